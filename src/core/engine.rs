@@ -1,0 +1,611 @@
+//! The fusion engine: AHRS samples and tracker reports in, one fused state
+//! per AHRS sample out. Pure: no I/O, no clock, no allocation per sample.
+//!
+//! Feed reports with [`Engine::on_tracker`] as they become known and
+//! samples with [`Engine::on_ahrs`]; a report is applied at its own time
+//! inside the AHRS interval it falls in, so a fix that is older than the
+//! sample is carried forward to the sample's time by the inertial solution,
+//! never held. Reports must come in time order and no later than the first
+//! AHRS sample after them (replay merges the files that way; the daemon
+//! re-runs the engine from a short history for late ones).
+
+use super::conventions::{Euler, quaternion_from_matrix};
+use super::earth::Earth;
+use super::filter::{ErrorStateFilter, NoiseModel, V};
+use super::mechanization::{ForcePolynomial, NavState, advance};
+use super::time::Timestamp;
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+
+/// Intervals between AHRS samples longer than this are bridged by a
+/// straight line instead of the parabola, with extra velocity uncertainty.
+pub const AHRS_GAP_S: f64 = 0.1;
+/// Acceleration uncertainty assumed across such a gap, m/s^2 (1 sigma).
+pub const AHRS_GAP_ACCEL_SIGMA: f64 = 1.0;
+/// Fewest consecutive rejected fixes before a re-initialisation.
+pub const REJECT_RESET_MIN_FIXES: u32 = 3;
+/// Capacity of the queue of reports waiting for the next AHRS sample.
+pub const PENDING_CAPACITY: usize = 64;
+
+/// Everything the engine needs to know, in SI units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EngineConfig {
+    pub earth: Earth,
+    /// `C_g^n`, a proper rotation.
+    pub c_g_n: Matrix3<f64>,
+    /// Reflector position in b relative to the accelerometer centre, m.
+    pub lever_arm_b: Vector3<f64>,
+    /// No accepted fix for longer than this: the beam counts as occluded.
+    pub tracker_timeout_ns: i64,
+    /// This long after the last accepted fix the output becomes invalid.
+    pub max_dead_reckoning_ns: i64,
+    /// Tracker noise, 1 sigma per axis: `constant + per_metre * range`,
+    /// range measured from n's origin (the tracker head), m and m/m.
+    pub tracker_noise_m: f64,
+    pub tracker_noise_per_m: f64,
+    /// Mahalanobis distance beyond which a fix is rejected.
+    pub gate: f64,
+    /// Rejections spanning this long (and at least
+    /// [`REJECT_RESET_MIN_FIXES`]) re-initialise the position from the fix.
+    pub reject_reset_ns: i64,
+    pub noise: NoiseModel,
+}
+
+/// One AHRS sample: eq. 7 attitude and specific force in b.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AhrsSample {
+    pub t: Timestamp,
+    pub attitude: Euler,
+    pub f_b: Vector3<f64>,
+}
+
+/// One tracker report: a reflector position in n (m), or `None` when the
+/// tracker reports its beam broken.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackerReport {
+    pub t: Timestamp,
+    pub position: Option<Vector3<f64>>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Mode {
+    Invalid,
+    Tracker,
+    DeadReckoning,
+}
+
+impl Mode {
+    /// The name used in OUT.csv.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Invalid => "invalid",
+            Mode::Tracker => "tracker",
+            Mode::DeadReckoning => "dead_reckoning",
+        }
+    }
+
+    /// The code used in the UDP telegram.
+    pub fn code(self) -> u8 {
+        match self {
+            Mode::Invalid => 0,
+            Mode::Tracker => 1,
+            Mode::DeadReckoning => 2,
+        }
+    }
+}
+
+/// The fused state at one AHRS sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusedState {
+    pub t: Timestamp,
+    pub mode: Mode,
+    /// Reflector position in n, m (zero when invalid).
+    pub position: Vector3<f64>,
+    /// Reflector velocity in n, m/s (zero when invalid).
+    pub velocity: Vector3<f64>,
+    /// 1-sigma position uncertainty per axis of n, m (infinite when invalid).
+    pub sigma: Vector3<f64>,
+    /// `C_b^n`, the body attitude in n (corrected for the estimated tilt).
+    pub c_b_n: Matrix3<f64>,
+    /// Time since the last accepted fix, ns.
+    pub since_fix_ns: Option<i64>,
+    /// Set on the sample at which a fix was reacquired after an occlusion
+    /// (or the position was re-initialised): the jump, m, between the
+    /// dead-reckoned and the measured reflector position.
+    pub reacquired_jump_m: Option<f64>,
+}
+
+impl FusedState {
+    /// Horizontal 1-sigma uncertainty, OUT.csv's `sigma_m`.
+    pub fn sigma_horizontal(&self) -> f64 {
+        self.sigma.x.hypot(self.sigma.y)
+    }
+
+    /// Attitude of b in n as a Hamilton unit quaternion (rotates b into n).
+    pub fn attitude(&self) -> UnitQuaternion<f64> {
+        if self.mode == Mode::Invalid {
+            UnitQuaternion::identity()
+        } else {
+            quaternion_from_matrix(&self.c_b_n)
+        }
+    }
+}
+
+/// Why the engine refused a sample or report (it is skipped, counted, and
+/// the engine state is unchanged).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InputError {
+    NonFinite,
+    NotAfterPrevious,
+}
+
+/// Counters: what the engine did with its input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct EngineStats {
+    pub ahrs_samples: u64,
+    pub ahrs_rejected: u64,
+    pub ahrs_gaps: u64,
+    pub fixes_accepted: u64,
+    /// Fixes outside the Mahalanobis gate.
+    pub fixes_rejected: u64,
+    /// Reports older than the engine's state, or out of order.
+    pub reports_late: u64,
+    pub reports_rejected: u64,
+    pub reports_overflowed: u64,
+    pub lost_reports: u64,
+    pub reacquisitions: u64,
+    /// Re-initialisations after persistent rejection or invalid periods.
+    pub resets: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Node {
+    t: Timestamp,
+    c_b_g: Matrix3<f64>,
+    f_b: Vector3<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct LastFix {
+    t: Timestamp,
+    /// Fix minus the filter's posterior reflector position at the fix time:
+    /// added to the filter's solution, it carries the fix forward.
+    offset: Vector3<f64>,
+    /// Reflector covariance diagonal just after the update, and the fix's
+    /// own noise variance.
+    post_var: Vector3<f64>,
+    fix_var: Vector3<f64>,
+}
+
+/// A fixed-capacity FIFO of reports (no allocation).
+#[derive(Debug, Clone)]
+struct ReportQueue {
+    buf: [TrackerReport; PENDING_CAPACITY],
+    head: usize,
+    len: usize,
+}
+
+impl ReportQueue {
+    fn new() -> Self {
+        Self { buf: [TrackerReport { t: Timestamp(0), position: None }; PENDING_CAPACITY], head: 0, len: 0 }
+    }
+    fn push(&mut self, r: TrackerReport) -> bool {
+        let overflow = self.len == PENDING_CAPACITY;
+        if overflow {
+            self.head = (self.head + 1) % PENDING_CAPACITY;
+            self.len -= 1;
+        }
+        self.buf[(self.head + self.len) % PENDING_CAPACITY] = r;
+        self.len += 1;
+        !overflow
+    }
+    fn peek(&self) -> Option<&TrackerReport> {
+        (self.len > 0).then(|| &self.buf[self.head])
+    }
+    fn last(&self) -> Option<&TrackerReport> {
+        (self.len > 0).then(|| &self.buf[(self.head + self.len - 1) % PENDING_CAPACITY])
+    }
+    fn pop(&mut self) -> Option<TrackerReport> {
+        let r = *self.peek()?;
+        self.head = (self.head + 1) % PENDING_CAPACITY;
+        self.len -= 1;
+        Some(r)
+    }
+}
+
+/// The filtered solution, once a first fix has arrived.
+#[derive(Debug, Clone)]
+struct Solution {
+    t: Timestamp,
+    nav: NavState,
+    filter: ErrorStateFilter,
+}
+
+/// The geometry of one AHRS interval `[t_k, t_k + h]`.
+struct Interval {
+    t_k: Timestamp,
+    h: f64,
+    force: ForcePolynomial,
+    /// Lever arm in g by the measured attitude at both ends (linearly
+    /// interpolated between them; the tilt correction is applied at use).
+    lever_k: Vector3<f64>,
+    lever_next: Vector3<f64>,
+    /// Corrected attitude in n and specific force in g at the interval's end.
+    c_b_n_next: Matrix3<f64>,
+    extra_velocity_var: f64,
+}
+
+impl Interval {
+    fn lever_at(&self, t: Timestamp) -> Vector3<f64> {
+        let w = (t.secs_since(self.t_k) / self.h).clamp(0.0, 1.0);
+        self.lever_k + (self.lever_next - self.lever_k) * w
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Engine {
+    cfg: EngineConfig,
+    prev: Option<Node>,
+    cur: Option<Node>,
+    pending: ReportQueue,
+    last_report_t: Option<Timestamp>,
+    solution: Option<Solution>,
+    last_fix: Option<LastFix>,
+    lost_since_fix: bool,
+    reject_streak: Option<(Timestamp, u32)>,
+    needs_reinit: bool,
+    jump: Option<f64>,
+    stats: EngineStats,
+}
+
+impl Engine {
+    pub fn new(cfg: EngineConfig) -> Self {
+        Self {
+            cfg,
+            prev: None,
+            cur: None,
+            pending: ReportQueue::new(),
+            last_report_t: None,
+            solution: None,
+            last_fix: None,
+            lost_since_fix: false,
+            reject_streak: None,
+            needs_reinit: false,
+            jump: None,
+            stats: EngineStats::default(),
+        }
+    }
+
+    pub fn config(&self) -> &EngineConfig {
+        &self.cfg
+    }
+
+    pub fn stats(&self) -> EngineStats {
+        self.stats
+    }
+
+    /// Replaces the alignment `C_g^n` (a reload) without touching the
+    /// filter state.
+    pub fn set_alignment(&mut self, c_g_n: Matrix3<f64>) {
+        self.cfg.c_g_n = c_g_n;
+    }
+
+    /// Estimated accelerometer bias (b, m/s^2) and tilt error (E, N, rad).
+    pub fn error_estimates(&self) -> Option<(Vector3<f64>, nalgebra::Vector2<f64>)> {
+        self.solution.as_ref().map(|s| (s.filter.bias, s.filter.tilt))
+    }
+
+    /// Covariance of the reflector position in n, m^2, at the last sample.
+    pub fn reflector_covariance(&self) -> Option<Matrix3<f64>> {
+        let s = self.solution.as_ref()?;
+        let cur = self.cur?;
+        let lever = s.filter.corrected(&cur.c_b_g) * self.cfg.lever_arm_b;
+        let cols = ErrorStateFilter::lever_tilt_columns(&self.cfg.c_g_n, &lever);
+        Some(s.filter.reflector_cov(&cols))
+    }
+
+    /// Queues a tracker report; it is applied with the next AHRS sample.
+    pub fn on_tracker(&mut self, report: TrackerReport) -> Result<(), InputError> {
+        if let Some(p) = report.position {
+            if !p.iter().all(|x| x.is_finite()) {
+                self.stats.reports_rejected += 1;
+                return Err(InputError::NonFinite);
+            }
+        }
+        let floor = self.pending.last().map(|r| r.t).or(self.last_report_t);
+        if floor.is_some_and(|f| report.t < f) || self.solution.as_ref().is_some_and(|s| report.t < s.t) {
+            self.stats.reports_late += 1;
+            return Err(InputError::NotAfterPrevious);
+        }
+        if !self.pending.push(report) {
+            self.stats.reports_overflowed += 1;
+        }
+        Ok(())
+    }
+
+    /// Fuses one AHRS sample (and every queued report up to its time) and
+    /// returns the state at the sample's time.
+    pub fn on_ahrs(&mut self, sample: AhrsSample) -> Result<FusedState, InputError> {
+        let a = sample.attitude;
+        if !(a.heading.is_finite() && a.pitch.is_finite() && a.roll.is_finite() && sample.f_b.iter().all(|x| x.is_finite())) {
+            self.stats.ahrs_rejected += 1;
+            return Err(InputError::NonFinite);
+        }
+        if self.cur.is_some_and(|c| sample.t <= c.t) {
+            self.stats.ahrs_rejected += 1;
+            return Err(InputError::NotAfterPrevious);
+        }
+        self.stats.ahrs_samples += 1;
+        let node = Node { t: sample.t, c_b_g: a.c_b_g(), f_b: sample.f_b };
+        self.jump = None;
+        match self.cur {
+            None => self.first_sample(node),
+            Some(cur) => self.interval(cur, node),
+        }
+        self.prev = self.cur;
+        self.cur = Some(node);
+        Ok(self.output(node))
+    }
+
+    fn first_sample(&mut self, node: Node) {
+        // Reports before the first AHRS sample: only the newest fix counts;
+        // it initialises the solution at the sample time, its age added to
+        // its uncertainty (the velocity is not known yet).
+        let mut newest = None;
+        while let Some(r) = self.pending.peek().copied() {
+            if r.t > node.t {
+                break;
+            }
+            self.pending.pop();
+            self.note_report_time(r.t);
+            match r.position {
+                Some(z) => newest = Some((r.t, z)),
+                None => self.stats.lost_reports += 1,
+            }
+        }
+        if let Some((t, z)) = newest {
+            let age = node.t.secs_since(t);
+            let lever = node.c_b_g * self.cfg.lever_arm_b;
+            let extra = (self.cfg.noise.velocity_initial * age).powi(2);
+            self.initialise(node.t, t, z, lever, extra);
+        }
+    }
+
+    fn note_report_time(&mut self, t: Timestamp) {
+        self.last_report_t = Some(t);
+    }
+
+    fn fix_variance(&self, z: &Vector3<f64>) -> Vector3<f64> {
+        let s = self.cfg.tracker_noise_m + self.cfg.tracker_noise_per_m * z.norm();
+        Vector3::repeat(s * s)
+    }
+
+    fn initialise(&mut self, t_state: Timestamp, t_fix: Timestamp, z: Vector3<f64>, lever_g: Vector3<f64>, extra_var: f64) {
+        let var = self.fix_variance(&z) + Vector3::repeat(extra_var);
+        let filter = ErrorStateFilter::new(self.cfg.noise, var);
+        let p_n = z - self.cfg.c_g_n * lever_g;
+        self.solution = Some(Solution { t: t_state, nav: NavState { p_n, v_g: Vector3::zeros() }, filter });
+        self.stats.fixes_accepted += 1;
+        self.last_fix = Some(LastFix { t: t_fix, offset: Vector3::zeros(), post_var: var, fix_var: var });
+        self.lost_since_fix = false;
+        self.reject_streak = None;
+        self.needs_reinit = false;
+    }
+
+    fn corrected_force(&self, filter: Option<&ErrorStateFilter>, n: &Node) -> (Matrix3<f64>, Vector3<f64>) {
+        match filter {
+            Some(f) => {
+                let c = f.corrected(&n.c_b_g);
+                (c, c * (n.f_b - f.bias))
+            }
+            None => (n.c_b_g, n.c_b_g * n.f_b),
+        }
+    }
+
+    fn build_interval(&self, cur: &Node, next: &Node) -> Interval {
+        let filter = self.solution.as_ref().map(|s| &s.filter);
+        let h = next.t.secs_since(cur.t);
+        let (_, f_k) = self.corrected_force(filter, cur);
+        let (c_next, f_next) = self.corrected_force(filter, next);
+        let gap = h > AHRS_GAP_S;
+        let force = match (self.prev, gap) {
+            (Some(prev), false) => {
+                let (_, f_prev) = self.corrected_force(filter, &prev);
+                let h_prev = cur.t.secs_since(prev.t);
+                if h_prev > AHRS_GAP_S {
+                    ForcePolynomial::linear(f_k, f_next, h)
+                } else {
+                    ForcePolynomial::quadratic(f_prev, h_prev, f_k, f_next, h)
+                }
+            }
+            _ => ForcePolynomial::linear(f_k, f_next, h),
+        };
+        Interval {
+            t_k: cur.t,
+            h,
+            force,
+            lever_k: cur.c_b_g * self.cfg.lever_arm_b,
+            lever_next: next.c_b_g * self.cfg.lever_arm_b,
+            c_b_n_next: self.cfg.c_g_n * c_next,
+            extra_velocity_var: if gap { (AHRS_GAP_ACCEL_SIGMA * h).powi(2) } else { 0.0 },
+        }
+    }
+
+    fn interval(&mut self, cur: Node, next: Node) {
+        let mut iv = self.build_interval(&cur, &next);
+        if iv.extra_velocity_var > 0.0 {
+            self.stats.ahrs_gaps += 1;
+            if let Some(s) = self.solution.as_mut() {
+                for i in 0..3 {
+                    s.filter.cov[(V + i, V + i)] += iv.extra_velocity_var;
+                }
+            }
+        }
+        while let Some(r) = self.pending.peek().copied() {
+            if r.t > next.t {
+                break;
+            }
+            self.pending.pop();
+            self.note_report_time(r.t);
+            match r.position {
+                None => {
+                    self.stats.lost_reports += 1;
+                    if self.last_fix.is_some_and(|f| r.t >= f.t) {
+                        self.lost_since_fix = true;
+                    }
+                }
+                Some(z) => {
+                    if self.solution.is_none() {
+                        // First fix: initialise at its time.
+                        let lever = iv.lever_at(r.t);
+                        let t_state = if r.t < iv.t_k { iv.t_k } else { r.t };
+                        let extra = (self.cfg.noise.velocity_initial * iv.t_k.secs_since(r.t).max(0.0)).powi(2);
+                        self.initialise(t_state, r.t, z, lever, extra);
+                        iv = self.build_interval(&cur, &next);
+                    } else {
+                        self.advance_to(r.t, &iv);
+                        if self.apply_fix(r.t, z, &iv) {
+                            // Bias and tilt changed: rebuild the force.
+                            iv = self.build_interval(&cur, &next);
+                        }
+                    }
+                }
+            }
+        }
+        self.advance_to(next.t, &iv);
+    }
+
+    /// Moves the solution from its time to `t` within the interval.
+    fn advance_to(&mut self, t: Timestamp, iv: &Interval) {
+        let cfg = &self.cfg;
+        let Some(s) = self.solution.as_mut() else { return };
+        if t <= s.t {
+            return;
+        }
+        let tau0 = s.t.secs_since(iv.t_k);
+        let d = t.secs_since(s.t);
+        advance(&cfg.earth, &cfg.c_g_n, &mut s.nav, &iv.force, tau0, d);
+        let f_mid = iv.force.at(tau0 + 0.5 * d);
+        s.filter.propagate(d, &iv.c_b_n_next, &cfg.c_g_n, &f_mid, iv.h);
+        s.t = t;
+    }
+
+    /// Gates and applies one fix at the solution's time; returns whether
+    /// the state changed.
+    fn apply_fix(&mut self, t: Timestamp, z: Vector3<f64>, iv: &Interval) -> bool {
+        let lever_meas = iv.lever_at(t);
+        let lever_g = match self.solution.as_ref() {
+            Some(s) => s.filter.correct_vector(&lever_meas),
+            None => lever_meas,
+        };
+        let r = self.fix_variance(&z);
+        let c_g_n = self.cfg.c_g_n;
+        let cols = ErrorStateFilter::lever_tilt_columns(&c_g_n, &lever_g);
+        let occluded = match self.last_fix {
+            Some(f) => self.lost_since_fix || t.nanos() - f.t.nanos() > self.cfg.tracker_timeout_ns,
+            None => true,
+        };
+        let Some(s) = self.solution.as_mut() else { return false };
+        let predicted = s.nav.p_n + c_g_n * lever_g;
+        let residual = z - predicted;
+        let inn = s.filter.innovation(residual, &r, &cols);
+        let reinit = self.needs_reinit || inn.is_none();
+        let accepted = !reinit && inn.is_some_and(|(i, _)| i.d2 <= self.cfg.gate * self.cfg.gate);
+        if !accepted && !reinit {
+            self.stats.fixes_rejected += 1;
+            let (start, count) = match self.reject_streak {
+                Some((start, count)) => (start, count + 1),
+                None => (t, 1),
+            };
+            self.reject_streak = Some((start, count));
+            let persistent = count >= REJECT_RESET_MIN_FIXES && t.nanos() - start.nanos() >= self.cfg.reject_reset_ns;
+            if !persistent {
+                return false;
+            }
+        }
+        if accepted {
+            let (_, s_inv) = inn.expect("accepted implies an innovation");
+            let dx = s.filter.update(residual, &s_inv, &r, &cols);
+            s.nav.p_n += dx.fixed_rows::<3>(0);
+            s.nav.v_g += c_g_n.transpose() * dx.fixed_rows::<3>(V);
+        } else {
+            // Re-initialise the position from the fix: after an invalid
+            // period, or after rejections that lasted too long to be outliers.
+            self.stats.resets += 1;
+            s.filter.reset_position(r);
+            s.nav.p_n = z - c_g_n * lever_g;
+        }
+        if !s.filter.is_healthy() {
+            // Never let a numerical accident poison the output: start over
+            // from this fix.
+            let noise = s.filter.noise;
+            s.filter = ErrorStateFilter::new(noise, r);
+            s.nav = NavState { p_n: z - c_g_n * lever_g, v_g: Vector3::zeros() };
+            self.stats.resets += 1;
+        }
+        // The tilt estimate moved: the lever arm in g moves with it.
+        let lever_g = s.filter.correct_vector(&lever_meas);
+        let post = s.nav.p_n + c_g_n * lever_g;
+        let post_cov = s.filter.reflector_cov(&cols);
+        self.stats.fixes_accepted += 1;
+        if occluded || !accepted {
+            self.stats.reacquisitions += 1;
+            let jump = residual.norm();
+            self.jump = Some(self.jump.map_or(jump, |j: f64| j.max(jump)));
+        }
+        self.last_fix = Some(LastFix { t, offset: z - post, post_var: post_cov.diagonal(), fix_var: r });
+        self.lost_since_fix = false;
+        self.reject_streak = None;
+        self.needs_reinit = false;
+        true
+    }
+
+    fn output(&mut self, node: Node) -> FusedState {
+        let invalid = FusedState {
+            t: node.t,
+            mode: Mode::Invalid,
+            position: Vector3::zeros(),
+            velocity: Vector3::zeros(),
+            sigma: Vector3::repeat(f64::INFINITY),
+            c_b_n: self.cfg.c_g_n * node.c_b_g,
+            since_fix_ns: self.last_fix.map(|f| node.t.nanos() - f.t.nanos()),
+            reacquired_jump_m: self.jump,
+        };
+        let (Some(s), Some(fix)) = (self.solution.as_ref(), self.last_fix) else {
+            return invalid;
+        };
+        let age = node.t.nanos() - fix.t.nanos();
+        if age > self.cfg.max_dead_reckoning_ns {
+            self.needs_reinit = true;
+            return invalid;
+        }
+        let c_b_g = s.filter.corrected(&node.c_b_g);
+        let lever_g = c_b_g * self.cfg.lever_arm_b;
+        let cols = ErrorStateFilter::lever_tilt_columns(&self.cfg.c_g_n, &lever_g);
+        let reflector = s.nav.p_n + self.cfg.c_g_n * lever_g;
+        let mut velocity = self.cfg.c_g_n * s.nav.v_g;
+        if let Some(cur) = self.cur {
+            // Lever-arm velocity from the attitude change over the interval.
+            let h = node.t.secs_since(cur.t);
+            let lever_prev = s.filter.corrected(&cur.c_b_g) * self.cfg.lever_arm_b;
+            velocity += self.cfg.c_g_n * (lever_g - lever_prev) / h;
+        }
+        let var = s.filter.reflector_cov(&cols).diagonal();
+        let fresh = !self.lost_since_fix && age <= self.cfg.tracker_timeout_ns;
+        let (mode, position, var) = if fresh {
+            let grown = (var - fix.post_var).map(|x| x.max(0.0));
+            (Mode::Tracker, reflector + fix.offset, fix.fix_var + grown)
+        } else {
+            (Mode::DeadReckoning, reflector, var)
+        };
+        FusedState {
+            t: node.t,
+            mode,
+            position,
+            velocity,
+            sigma: var.map(f64::sqrt),
+            c_b_n: self.cfg.c_g_n * c_b_g,
+            since_fix_ns: Some(age),
+            reacquired_jump_m: self.jump,
+        }
+    }
+}

@@ -1,0 +1,344 @@
+//! The error-state Kalman filter behind dead reckoning.
+//!
+//! Error state (11): position of the accelerometer centre in n (3), velocity
+//! in n (3), accelerometer bias in b (3), and the AHRS tilt error about the
+//! geographic east and north axes (2). The tilt error is what a real AHRS
+//! gets wrong slowly (a fraction of a degree, wandering over minutes); it
+//! leaks gravity into the horizontal acceleration (0.03 deg is 0.5 mg) in
+//! the g frame, while a bias stays fixed in b. Both are observable while the
+//! tracker sees the vehicle, and both are removed from the acceleration that
+//! dead reckoning integrates.
+//!
+//! Dynamics (first order over a step `d`):
+//!
+//! ```text
+//! dp' = dv
+//! dv' = -C_b^n db + C_g^n [f^g x]_(E,N) dpsi + w_a
+//! db' = w_b                         (random walk)
+//! dpsi' = -dpsi / tau + w_psi       (first-order Gauss-Markov)
+//! ```
+//!
+//! Measurement: the tracker sees the reflector, `z = p + C_g^n C_b^g l`, so
+//! `H = [I, 0, 0, C_g^n [l^g x]_(E,N)]`.
+//!
+//! The covariance is propagated with the sparsity of the transition matrix
+//! spelled out, which is what keeps one AHRS step within a few hundred
+//! nanoseconds; `tests::structured_propagation_matches_dense` checks it
+//! against the plain `F P F^T + Q`.
+
+use nalgebra::{Matrix3, SMatrix, SVector, Vector2, Vector3};
+
+pub const N: usize = 11;
+pub type Cov = SMatrix<f64, N, N>;
+pub type ErrorVector = SVector<f64, N>;
+
+/// Index of each block in the error state.
+pub const P: usize = 0;
+pub const V: usize = 3;
+pub const B: usize = 6;
+pub const PSI: usize = 9;
+
+/// Noise model of the sensors, all in SI units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NoiseModel {
+    /// Accelerometer white noise density, m/s^2/sqrt(Hz).
+    pub accel_density: f64,
+    /// White noise of the AHRS tilt angles, per sample, rad.
+    pub attitude_white: f64,
+    /// Initial accelerometer bias uncertainty, 1 sigma per axis, m/s^2.
+    pub bias_initial: f64,
+    /// Bias random walk, m/s^2/sqrt(s).
+    pub bias_walk: f64,
+    /// Tilt error: stationary 1 sigma, rad, and correlation time, s.
+    pub tilt_sigma: f64,
+    pub tilt_time: f64,
+    /// Velocity uncertainty at initialisation, 1 sigma per axis, m/s.
+    pub velocity_initial: f64,
+}
+
+/// What the filter reports about one measurement update.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Innovation {
+    /// z - h(x), m.
+    pub residual: Vector3<f64>,
+    /// Squared Mahalanobis distance of the residual.
+    pub d2: f64,
+}
+
+/// Filter state: the estimated error-model quantities and the covariance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ErrorStateFilter {
+    pub cov: Cov,
+    /// Estimated accelerometer bias in b, m/s^2.
+    pub bias: Vector3<f64>,
+    /// Estimated AHRS tilt error (east, north), rad.
+    pub tilt: Vector2<f64>,
+    pub noise: NoiseModel,
+}
+
+impl ErrorStateFilter {
+    /// A filter at a first fix: position known to the tracker's noise,
+    /// velocity, bias and tilt known only to their priors.
+    pub fn new(noise: NoiseModel, position_var: Vector3<f64>) -> Self {
+        let mut cov = Cov::zeros();
+        for i in 0..3 {
+            cov[(P + i, P + i)] = position_var[i];
+            cov[(V + i, V + i)] = noise.velocity_initial.powi(2);
+            cov[(B + i, B + i)] = noise.bias_initial.powi(2);
+        }
+        for i in 0..2 {
+            cov[(PSI + i, PSI + i)] = noise.tilt_sigma.powi(2);
+        }
+        Self { cov, bias: Vector3::zeros(), tilt: Vector2::zeros(), noise }
+    }
+
+    /// The attitude `C_b^g` corrected for the estimated tilt error:
+    /// `(I - [psi x]) C_meas`.
+    #[inline]
+    pub fn corrected(&self, c_b_g_measured: &Matrix3<f64>) -> Matrix3<f64> {
+        let (e, n) = (self.tilt.x, self.tilt.y);
+        // I - [psi x] with psi = (e, n, 0).
+        let m = Matrix3::new(1.0, 0.0, -n, 0.0, 1.0, e, n, -e, 1.0);
+        m * c_b_g_measured
+    }
+
+    /// A vector in g corrected for the estimated tilt: `(I - [psi x]) v`.
+    #[inline]
+    pub fn correct_vector(&self, v: &Vector3<f64>) -> Vector3<f64> {
+        let psi = Vector3::new(self.tilt.x, self.tilt.y, 0.0);
+        v - psi.cross(v)
+    }
+
+    /// Propagates the covariance over `d` seconds. `c_b_n` is the corrected
+    /// attitude in n, `f_g` the specific force in g, `sample_interval` the
+    /// AHRS interval the step belongs to (the tilt white noise is per sample).
+    #[inline]
+    pub fn propagate(&mut self, d: f64, c_b_n: &Matrix3<f64>, c_g_n: &Matrix3<f64>, f_g: &Vector3<f64>, sample_interval: f64) {
+        if d <= 0.0 {
+            return;
+        }
+        let decay = (-d / self.noise.tilt_time).exp();
+        let g = self.transition_block(d, c_b_n, c_g_n, f_g);
+        let p = &self.cov;
+        // M = E P, E = Phi - I (rows 0..3: d on the velocity rows; rows 3..6:
+        // G on the bias and tilt rows; rows 9..11: (decay - 1) on the tilt).
+        let mut m = Cov::zeros();
+        m.fixed_view_mut::<3, N>(P, 0).copy_from(&(p.fixed_view::<3, N>(V, 0) * d));
+        m.fixed_view_mut::<3, N>(V, 0).copy_from(&(g * p.fixed_view::<5, N>(B, 0)));
+        m.fixed_view_mut::<2, N>(PSI, 0).copy_from(&(p.fixed_view::<2, N>(PSI, 0) * (decay - 1.0)));
+        // E P E^T = M E^T, column blocks as above.
+        let mut met = Cov::zeros();
+        met.fixed_view_mut::<N, 3>(0, P).copy_from(&(m.fixed_view::<N, 3>(0, V) * d));
+        met.fixed_view_mut::<N, 3>(0, V).copy_from(&(m.fixed_view::<N, 5>(0, B) * g.transpose()));
+        met.fixed_view_mut::<N, 2>(0, PSI).copy_from(&(m.fixed_view::<N, 2>(0, PSI) * (decay - 1.0)));
+        let mut next = p + m + m.transpose() + met;
+        // Process noise.
+        let nm = &self.noise;
+        let qv = nm.accel_density.powi(2) * d;
+        let qv_tilt = (f_g.z * nm.attitude_white).powi(2) * sample_interval * d;
+        for i in 0..3 {
+            let q_att = if i < 2 { qv_tilt } else { 0.0 };
+            next[(V + i, V + i)] += qv + q_att;
+            next[(B + i, B + i)] += nm.bias_walk.powi(2) * d;
+        }
+        let qpsi = nm.tilt_sigma.powi(2) * (1.0 - decay * decay);
+        next[(PSI, PSI)] += qpsi;
+        next[(PSI + 1, PSI + 1)] += qpsi;
+        self.cov = next;
+        self.tilt *= decay;
+    }
+
+    /// The 3x5 block of `Phi - I` that maps bias and tilt errors into the
+    /// velocity error over `d`.
+    #[inline]
+    pub fn transition_block(&self, d: f64, c_b_n: &Matrix3<f64>, c_g_n: &Matrix3<f64>, f_g: &Vector3<f64>) -> SMatrix<f64, 3, 5> {
+        let mut g = SMatrix::<f64, 3, 5>::zeros();
+        g.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-c_b_n * d));
+        // [f x] columns east and north: (0, fU, -fN) and (-fU, 0, fE).
+        let fe = Vector3::new(0.0, f_g.z, -f_g.y);
+        let fn_ = Vector3::new(-f_g.z, 0.0, f_g.x);
+        g.set_column(3, &(c_g_n * fe * d));
+        g.set_column(4, &(c_g_n * fn_ * d));
+        g
+    }
+
+    /// The tilt columns of the measurement matrix for a lever arm `l_g`
+    /// (the lever arm in g): `C_g^n [l^g x]_(E,N)`.
+    #[inline]
+    pub fn lever_tilt_columns(c_g_n: &Matrix3<f64>, l_g: &Vector3<f64>) -> SMatrix<f64, 3, 2> {
+        let le = Vector3::new(0.0, l_g.z, -l_g.y);
+        let ln = Vector3::new(-l_g.z, 0.0, l_g.x);
+        SMatrix::<f64, 3, 2>::from_columns(&[c_g_n * le, c_g_n * ln])
+    }
+
+    /// Covariance of the reflector position `p + C_b^n l` in n: `H P H^T`.
+    #[inline]
+    pub fn reflector_cov(&self, l_cols: &SMatrix<f64, 3, 2>) -> Matrix3<f64> {
+        let hp = self.cov.fixed_view::<3, N>(P, 0) + l_cols * self.cov.fixed_view::<2, N>(PSI, 0);
+        hp.fixed_view::<3, 3>(0, P) + hp.fixed_view::<3, 2>(0, PSI) * l_cols.transpose()
+    }
+
+    /// Innovation of a position fix `residual = z - h(x)` with noise `r`
+    /// (variances per axis), without changing the state.
+    #[inline]
+    pub fn innovation(&self, residual: Vector3<f64>, r: &Vector3<f64>, l_cols: &SMatrix<f64, 3, 2>) -> Option<(Innovation, Matrix3<f64>)> {
+        let s = self.reflector_cov(l_cols) + Matrix3::from_diagonal(r);
+        let s_inv = s.try_inverse()?;
+        let d2 = (residual.transpose() * s_inv * residual)[(0, 0)];
+        if !d2.is_finite() {
+            return None;
+        }
+        Some((Innovation { residual, d2 }, s_inv))
+    }
+
+    /// Kalman update with a position fix; returns the error-state
+    /// correction for the caller to apply to the navigation state (position
+    /// and velocity); bias and tilt are applied here.
+    pub fn update(&mut self, residual: Vector3<f64>, s_inv: &Matrix3<f64>, r: &Vector3<f64>, l_cols: &SMatrix<f64, 3, 2>) -> ErrorVector {
+        let p = &self.cov;
+        let hp: SMatrix<f64, 3, N> = p.fixed_view::<3, N>(P, 0) + l_cols * p.fixed_view::<2, N>(PSI, 0);
+        let k: SMatrix<f64, N, 3> = hp.transpose() * s_inv;
+        // Joseph form, with H's sparsity: A = P - K H P; P+ = A - (A H^T - K R) K^T.
+        let a = p - k * hp;
+        let aht: SMatrix<f64, N, 3> = a.fixed_view::<N, 3>(0, P) + a.fixed_view::<N, 2>(0, PSI) * l_cols.transpose();
+        let kr = k * Matrix3::from_diagonal(r);
+        let mut next = a - (aht - kr) * k.transpose();
+        // Keep it exactly symmetric.
+        next = (next + next.transpose()) * 0.5;
+        self.cov = next;
+        let dx = k * residual;
+        self.bias += dx.fixed_rows::<3>(B);
+        self.tilt += dx.fixed_rows::<2>(PSI);
+        dx
+    }
+
+    /// Forgets position (and its correlations) and sets it to `var`: a
+    /// re-initialisation from a fix. Velocity uncertainty is raised to at
+    /// least its initial value, since the old velocity may be what was wrong.
+    pub fn reset_position(&mut self, var: Vector3<f64>) {
+        for i in 0..3 {
+            for j in 0..N {
+                self.cov[(P + i, j)] = 0.0;
+                self.cov[(j, P + i)] = 0.0;
+            }
+        }
+        for i in 0..3 {
+            self.cov[(P + i, P + i)] = var[i];
+            let vv = self.noise.velocity_initial.powi(2);
+            if self.cov[(V + i, V + i)] < vv {
+                for j in 0..N {
+                    self.cov[(V + i, j)] = 0.0;
+                    self.cov[(j, V + i)] = 0.0;
+                }
+                self.cov[(V + i, V + i)] = vv;
+            }
+        }
+    }
+
+    /// True when every covariance entry is finite and the diagonal is
+    /// non-negative: the guard against a poisoned filter.
+    pub fn is_healthy(&self) -> bool {
+        self.cov.iter().all(|x| x.is_finite())
+            && (0..N).all(|i| self.cov[(i, i)] >= 0.0)
+            && self.bias.iter().all(|x| x.is_finite())
+            && self.tilt.iter().all(|x| x.is_finite())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::conventions::Euler;
+
+    fn noise() -> NoiseModel {
+        NoiseModel {
+            accel_density: 1e-3,
+            attitude_white: 2e-4,
+            bias_initial: 0.05,
+            bias_walk: 1e-4,
+            tilt_sigma: 5e-4,
+            tilt_time: 60.0,
+            velocity_initial: 5.0,
+        }
+    }
+
+    fn random_spd(seed: u64) -> Cov {
+        // A deterministic, well-conditioned SPD matrix.
+        let mut x = seed;
+        let mut a = Cov::zeros();
+        for v in a.iter_mut() {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            *v = ((x >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
+        }
+        a * a.transpose() + Cov::identity() * 0.1
+    }
+
+    #[test]
+    fn structured_propagation_matches_dense() {
+        let mut f = ErrorStateFilter::new(noise(), Vector3::repeat(1e-9));
+        f.cov = random_spd(7);
+        f.tilt = Vector2::new(1e-4, -2e-4);
+        let c_g_n = Euler::from_deg(-40.0, 0.2, 1.5).c_g_b();
+        let c_b_g = Euler::from_deg(123.0, 2.0, -3.0).c_b_g();
+        let c_b_n = c_g_n * c_b_g;
+        let f_g = Vector3::new(0.3, -0.7, 9.81);
+        let (d, h) = (0.004, 0.005);
+        // Dense reference.
+        let mut phi = Cov::identity();
+        phi.fixed_view_mut::<3, 3>(P, V).copy_from(&(Matrix3::identity() * d));
+        let g = f.transition_block(d, &c_b_n, &c_g_n, &f_g);
+        phi.fixed_view_mut::<3, 5>(V, B).copy_from(&g);
+        let decay = (-d / 60.0f64).exp();
+        phi[(PSI, PSI)] = decay;
+        phi[(PSI + 1, PSI + 1)] = decay;
+        let mut dense = phi * f.cov * phi.transpose();
+        let n = noise();
+        for i in 0..3 {
+            dense[(V + i, V + i)] += n.accel_density.powi(2) * d + if i < 2 { (9.81 * n.attitude_white).powi(2) * h * d } else { 0.0 };
+            dense[(B + i, B + i)] += n.bias_walk.powi(2) * d;
+        }
+        for i in 0..2 {
+            dense[(PSI + i, PSI + i)] += n.tilt_sigma.powi(2) * (1.0 - decay * decay);
+        }
+        f.propagate(d, &c_b_n, &c_g_n, &f_g, h);
+        assert!((f.cov - dense).amax() < 1e-12, "{}", (f.cov - dense).amax());
+    }
+
+    #[test]
+    fn structured_update_matches_textbook_form() {
+        let mut f = ErrorStateFilter::new(noise(), Vector3::repeat(1e-9));
+        f.cov = random_spd(11);
+        let c_g_n = Euler::from_deg(-40.0, 0.2, 1.5).c_g_b();
+        let l_cols = ErrorStateFilter::lever_tilt_columns(&c_g_n, &Vector3::new(0.2, -0.1, 0.8));
+        let mut h = SMatrix::<f64, 3, N>::zeros();
+        h.fixed_view_mut::<3, 3>(0, P).copy_from(&Matrix3::identity());
+        h.fixed_view_mut::<3, 2>(0, PSI).copy_from(&l_cols);
+        let r = Vector3::repeat(0.3);
+        let p0 = f.cov;
+        let s = h * p0 * h.transpose() + Matrix3::from_diagonal(&r);
+        let k = p0 * h.transpose() * s.try_inverse().unwrap();
+        let textbook = (Cov::identity() - k * h) * p0;
+        let y = Vector3::new(0.1, -0.2, 0.05);
+        let (inn, s_inv) = f.innovation(y, &r, &l_cols).unwrap();
+        assert!((inn.d2 - (y.transpose() * s.try_inverse().unwrap() * y)[(0, 0)]).abs() < 1e-9);
+        let dx = f.update(y, &s_inv, &r, &l_cols);
+        assert!((f.cov - textbook).amax() < 1e-9);
+        assert!((dx - k * y).amax() < 1e-12);
+    }
+
+    #[test]
+    fn reset_position_decouples_and_sets_variance() {
+        let mut f = ErrorStateFilter::new(noise(), Vector3::repeat(1e-9));
+        f.cov = random_spd(3);
+        f.reset_position(Vector3::repeat(4e-10));
+        for i in 0..3 {
+            assert_eq!(f.cov[(i, i)], 4e-10);
+            for j in 0..N {
+                if j != i {
+                    assert_eq!(f.cov[(i, j)], 0.0);
+                }
+            }
+        }
+        assert!(f.is_healthy());
+    }
+}

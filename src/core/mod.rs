@@ -1,0 +1,8 @@
+//! Pure maths and estimation: no I/O, no async, no clocks.
+
+pub mod conventions;
+pub mod earth;
+pub mod engine;
+pub mod filter;
+pub mod mechanization;
+pub mod time;

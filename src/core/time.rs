@@ -1,0 +1,175 @@
+//! Time stamps: integer nanoseconds on one time line shared by the AHRS and
+//! tracker samples. Integer time keeps replay exact: `t_s` is parsed from its
+//! decimal text straight into nanoseconds, so differences of UNIX-epoch
+//! stamps carry no floating-point rounding.
+
+use std::fmt;
+
+/// Nanoseconds on the samples' time line (any epoch).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]
+pub struct Timestamp(pub i64);
+
+impl Timestamp {
+    pub const fn from_nanos(ns: i64) -> Self {
+        Self(ns)
+    }
+
+    pub fn from_secs_f64(s: f64) -> Self {
+        Self((s * 1e9).round() as i64)
+    }
+
+    pub const fn nanos(self) -> i64 {
+        self.0
+    }
+
+    pub fn as_secs_f64(self) -> f64 {
+        self.0 as f64 * 1e-9
+    }
+
+    /// `self - earlier` in seconds.
+    #[inline]
+    pub fn secs_since(self, earlier: Timestamp) -> f64 {
+        (self.0 - earlier.0) as f64 * 1e-9
+    }
+
+    pub fn add_secs(self, s: f64) -> Self {
+        Self(self.0 + (s * 1e9).round() as i64)
+    }
+}
+
+/// Seconds with nine decimals, trailing zeros trimmed (at least one
+/// decimal): exact, and the form `t_s` is written in.
+impl fmt::Display for Timestamp {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let ns = self.0;
+        let sign = if ns < 0 { "-" } else { "" };
+        let abs = ns.unsigned_abs();
+        let (secs, frac) = (abs / 1_000_000_000, abs % 1_000_000_000);
+        let mut digits = [b'0'; 9];
+        let mut x = frac;
+        for d in digits.iter_mut().rev() {
+            *d = b'0' + (x % 10) as u8;
+            x /= 10;
+        }
+        let mut end = 9;
+        while end > 1 && digits[end - 1] == b'0' {
+            end -= 1;
+        }
+        // Digits are ASCII by construction.
+        let frac = std::str::from_utf8(&digits[..end]).map_err(|_| fmt::Error)?;
+        write!(f, "{sign}{secs}.{frac}")
+    }
+}
+
+/// Why a decimal seconds field is not a time stamp.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TimeParseError {
+    Empty,
+    NotDecimal,
+    OutOfRange,
+}
+
+impl fmt::Display for TimeParseError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Empty => "empty time stamp",
+            Self::NotDecimal => "expected decimal seconds such as 12.345",
+            Self::OutOfRange => "time stamp out of range (more than 292 years from its epoch)",
+        })
+    }
+}
+
+/// Parses decimal seconds (`[-]digits[.digits]`, optionally with an
+/// exponent) into nanoseconds; plain decimals are converted exactly, with
+/// digits beyond the ninth decimal rounded half away from zero.
+pub fn parse_seconds(text: &str) -> Result<Timestamp, TimeParseError> {
+    let s = text.trim();
+    if s.is_empty() {
+        return Err(TimeParseError::Empty);
+    }
+    if s.bytes().any(|b| b == b'e' || b == b'E') {
+        // Rare in practice; go through f64, still rejecting NaN and inf.
+        let v: f64 = s.parse().map_err(|_| TimeParseError::NotDecimal)?;
+        if !v.is_finite() {
+            return Err(TimeParseError::NotDecimal);
+        }
+        if v.abs() > 9.2e9 {
+            return Err(TimeParseError::OutOfRange);
+        }
+        return Ok(Timestamp::from_secs_f64(v));
+    }
+    let (neg, body) = match s.as_bytes()[0] {
+        b'-' => (true, &s[1..]),
+        b'+' => (false, &s[1..]),
+        _ => (false, s),
+    };
+    let (int_part, frac_part) = match body.find('.') {
+        Some(i) => (&body[..i], &body[i + 1..]),
+        None => (body, ""),
+    };
+    if int_part.is_empty() && frac_part.is_empty() {
+        return Err(TimeParseError::NotDecimal);
+    }
+    if !int_part.bytes().all(|b| b.is_ascii_digit()) || !frac_part.bytes().all(|b| b.is_ascii_digit()) {
+        return Err(TimeParseError::NotDecimal);
+    }
+    let mut secs: i64 = 0;
+    for b in int_part.bytes() {
+        secs = secs
+            .checked_mul(10)
+            .and_then(|x| x.checked_add((b - b'0') as i64))
+            .ok_or(TimeParseError::OutOfRange)?;
+    }
+    let mut frac: i64 = 0;
+    let fb = frac_part.as_bytes();
+    for i in 0..9 {
+        frac = frac * 10 + fb.get(i).map_or(0, |b| (b - b'0') as i64);
+    }
+    if fb.len() > 9 && fb[9] >= b'5' {
+        frac += 1;
+    }
+    let ns = secs
+        .checked_mul(1_000_000_000)
+        .and_then(|x| x.checked_add(frac))
+        .ok_or(TimeParseError::OutOfRange)?;
+    Ok(Timestamp(if neg { -ns } else { ns }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn parses_exactly() {
+        assert_eq!(parse_seconds("1765530000.005").unwrap().0, 1_765_530_000_005_000_000);
+        assert_eq!(parse_seconds("0.000000001").unwrap().0, 1);
+        assert_eq!(parse_seconds("-1.5").unwrap().0, -1_500_000_000);
+        assert_eq!(parse_seconds("12").unwrap().0, 12_000_000_000);
+        assert_eq!(parse_seconds(".25").unwrap().0, 250_000_000);
+        assert_eq!(parse_seconds("1.0000000005").unwrap().0, 1_000_000_001);
+        assert_eq!(parse_seconds("1e-3").unwrap().0, 1_000_000);
+    }
+
+    #[test]
+    fn rejects_garbage() {
+        for bad in ["", "abc", "1.2.3", "nan", "inf", "1e400", "-", ".", "1,5", "99999999999999999999"] {
+            assert!(parse_seconds(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn display_trims_and_keeps_one_decimal() {
+        assert_eq!(Timestamp(1_500_000_000).to_string(), "1.5");
+        assert_eq!(Timestamp(2_000_000_000).to_string(), "2.0");
+        assert_eq!(Timestamp(-5_000_001).to_string(), "-0.005000001");
+    }
+
+    proptest! {
+        #[test]
+        fn display_round_trips(ns in -4_000_000_000_000_000_000i64..4_000_000_000_000_000_000i64) {
+            let t = Timestamp(ns);
+            prop_assert_eq!(parse_seconds(&t.to_string()).unwrap(), t);
+        }
+    }
+}

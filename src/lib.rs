@@ -1,0 +1,7 @@
+//! trackfuse: fused laser-tracker / AHRS positioning for indoor vehicles.
+//!
+//! Layers (see `docs/architecture.md`): [`core`] holds the pure maths and
+//! estimation, [`files`] the replay file formats, [`sim`] the simulator with
+//! known truth, and [`cli`] the command-line front end.
+
+pub mod core;
