@@ -5,3 +5,4 @@
 //! known truth, and [`cli`] the command-line front end.
 
 pub mod core;
+pub mod error;
