@@ -374,9 +374,13 @@ impl Engine {
         self.last_report_t = Some(t);
     }
 
+    /// Noise variance of a fix, per axis: the tracker's own, plus the
+    /// attitude noise that the lever arm turns into position noise of the
+    /// prediction the fix is compared with.
     fn fix_variance(&self, z: &Vector3<f64>) -> Vector3<f64> {
         let s = self.cfg.tracker_noise_m + self.cfg.tracker_noise_per_m * z.norm();
-        Vector3::repeat(s * s)
+        let lever = self.cfg.noise.attitude_white * self.cfg.lever_arm_b.norm();
+        Vector3::repeat(s * s + lever * lever)
     }
 
     fn initialise(&mut self, t_state: Timestamp, t_fix: Timestamp, z: Vector3<f64>, lever_g: Vector3<f64>, extra_var: f64) {

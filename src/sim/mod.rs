@@ -1,0 +1,6 @@
+//! Simulators with known truth, for tests, benchmarks and users without
+//! hardware. Pure: they produce samples in memory; the CLI writes files.
+
+pub mod rng;
+pub mod scenario;
+pub mod trajectory;
