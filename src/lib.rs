@@ -6,3 +6,6 @@
 
 pub mod core;
 pub mod error;
+pub mod fusion_run;
+pub mod plot;
+pub mod sim;
