@@ -1,3 +1,6 @@
+//! The `trackfuse` binary: parse the command line, run the subcommand, map
+//! its outcome to the exit code (0 ok, 1 runtime failure, 2 bad input).
+
 fn main() {
-    println!("Hello, world!");
+    std::process::exit(trackfuse::cli::main());
 }

@@ -23,6 +23,10 @@ pub const AHRS_GAP_S: f64 = 0.1;
 pub const AHRS_GAP_ACCEL_SIGMA: f64 = 1.0;
 /// Fewest consecutive rejected fixes before a re-initialisation.
 pub const REJECT_RESET_MIN_FIXES: u32 = 3;
+/// Specific force beyond this (50 g, m/s^2) is not a measurement: refused.
+pub const MAX_SPECIFIC_FORCE: f64 = 500.0;
+/// Fixes farther than this from n's origin (the tracker), m, are refused.
+pub const MAX_FIX_RANGE_M: f64 = 10_000.0;
 /// Capacity of the queue of reports waiting for the next AHRS sample.
 pub const PENDING_CAPACITY: usize = 64;
 
@@ -135,6 +139,9 @@ impl FusedState {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum InputError {
     NonFinite,
+    /// Outside what the sensor can physically report (|f| over 50 g, pitch
+    /// beyond +-90 deg, a fix more than 10 km away).
+    OutOfRange,
     NotAfterPrevious,
 }
 
@@ -218,6 +225,12 @@ struct Solution {
     t: Timestamp,
     nav: NavState,
     filter: ErrorStateFilter,
+}
+
+impl Solution {
+    fn is_healthy(&self) -> bool {
+        self.filter.is_healthy() && self.nav.p_n.iter().chain(self.nav.v_g.iter()).all(|x| x.is_finite() && x.abs() < 1e7)
+    }
 }
 
 /// The geometry of one AHRS interval `[t_k, t_k + h]`.
@@ -310,6 +323,10 @@ impl Engine {
                 self.stats.reports_rejected += 1;
                 return Err(InputError::NonFinite);
             }
+            if p.norm() > MAX_FIX_RANGE_M {
+                self.stats.reports_rejected += 1;
+                return Err(InputError::OutOfRange);
+            }
         }
         let floor = self.pending.last().map(|r| r.t).or(self.last_report_t);
         if floor.is_some_and(|f| report.t < f) || self.solution.as_ref().is_some_and(|s| report.t < s.t) {
@@ -329,6 +346,10 @@ impl Engine {
         if !(a.heading.is_finite() && a.pitch.is_finite() && a.roll.is_finite() && sample.f_b.iter().all(|x| x.is_finite())) {
             self.stats.ahrs_rejected += 1;
             return Err(InputError::NonFinite);
+        }
+        if sample.f_b.norm() > MAX_SPECIFIC_FORCE || a.pitch.abs() > std::f64::consts::FRAC_PI_2 + 1e-9 {
+            self.stats.ahrs_rejected += 1;
+            return Err(InputError::OutOfRange);
         }
         if self.cur.is_some_and(|c| sample.t <= c.t) {
             self.stats.ahrs_rejected += 1;
@@ -476,6 +497,13 @@ impl Engine {
             }
         }
         self.advance_to(next.t, &iv);
+        if self.solution.as_ref().is_some_and(|s| !s.is_healthy()) {
+            // A numerical accident must never reach the output: forget the
+            // solution; the next fix starts over.
+            self.solution = None;
+            self.last_fix = None;
+            self.stats.resets += 1;
+        }
     }
 
     /// Moves the solution from its time to `t` within the interval.
@@ -587,11 +615,14 @@ impl Engine {
         let cols = ErrorStateFilter::lever_tilt_columns(&self.cfg.c_g_n, &lever_g);
         let reflector = s.nav.p_n + self.cfg.c_g_n * lever_g;
         let mut velocity = self.cfg.c_g_n * s.nav.v_g;
-        if let Some(cur) = self.cur {
-            // Lever-arm velocity from the attitude change over the interval.
-            let h = node.t.secs_since(cur.t);
-            let lever_prev = s.filter.corrected(&cur.c_b_g) * self.cfg.lever_arm_b;
-            velocity += self.cfg.c_g_n * (lever_g - lever_prev) / h;
+        if let Some(prev) = self.prev {
+            // Lever-arm velocity from the attitude change over the interval
+            // (`prev` is the sample before `node` once on_ahrs has shifted).
+            let h = node.t.secs_since(prev.t);
+            if h > 0.0 {
+                let lever_prev = s.filter.corrected(&prev.c_b_g) * self.cfg.lever_arm_b;
+                velocity += self.cfg.c_g_n * (lever_g - lever_prev) / h;
+            }
         }
         let var = s.filter.reflector_cov(&cols).diagonal();
         let fresh = !self.lost_since_fix && age <= self.cfg.tracker_timeout_ns;
@@ -610,6 +641,147 @@ impl Engine {
             c_b_n: self.cfg.c_g_n * c_b_g,
             since_fix_ns: Some(age),
             reacquired_jump_m: self.jump,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    pub(crate) fn test_config() -> EngineConfig {
+        EngineConfig {
+            earth: Earth::new(0.68, 50.0, None),
+            c_g_n: Euler::from_deg(-40.0, 0.2, 1.7).c_g_b(),
+            lever_arm_b: Vector3::new(0.1, 0.2, 0.9),
+            tracker_timeout_ns: 50_000_000,
+            max_dead_reckoning_ns: 10_000_000_000,
+            tracker_noise_m: 15e-6,
+            tracker_noise_per_m: 5e-6,
+            gate: 5.0,
+            reject_reset_ns: 500_000_000,
+            noise: NoiseModel {
+                accel_density: 1e-3,
+                attitude_white: 5e-5,
+                bias_initial: 0.05,
+                bias_walk: 1e-4,
+                tilt_sigma: 5e-4,
+                tilt_time: 60.0,
+                velocity_initial: 5.0,
+            },
+        }
+    }
+
+    fn level(t_ms: i64) -> AhrsSample {
+        AhrsSample { t: Timestamp(t_ms * 1_000_000), attitude: Euler::default(), f_b: Vector3::new(0.0, 0.0, 9.80) }
+    }
+
+    #[test]
+    fn invalid_until_the_first_fix_then_tracker() {
+        let mut e = Engine::new(test_config());
+        let s = e.on_ahrs(level(0)).unwrap();
+        assert_eq!(s.mode, Mode::Invalid);
+        assert!(s.sigma.x.is_infinite());
+        e.on_tracker(TrackerReport { t: Timestamp(3_000_000), position: Some(Vector3::new(1.0, 2.0, 3.0)) }).unwrap();
+        let s = e.on_ahrs(level(5)).unwrap();
+        assert_eq!(s.mode, Mode::Tracker);
+        assert!((s.position - Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-3);
+    }
+
+    #[test]
+    fn refuses_bad_samples_without_changing_state() {
+        let mut e = Engine::new(test_config());
+        e.on_ahrs(level(10)).unwrap();
+        assert_eq!(e.on_ahrs(level(10)), Err(InputError::NotAfterPrevious));
+        let mut bad = level(20);
+        bad.f_b.x = f64::NAN;
+        assert_eq!(e.on_ahrs(bad), Err(InputError::NonFinite));
+        let bad_fix = TrackerReport { t: Timestamp(30_000_000), position: Some(Vector3::new(f64::INFINITY, 0.0, 0.0)) };
+        assert_eq!(e.on_tracker(bad_fix), Err(InputError::NonFinite));
+        assert_eq!(e.stats().ahrs_rejected, 2);
+        assert_eq!(e.stats().reports_rejected, 1);
+        assert!(e.on_ahrs(level(20)).is_ok());
+    }
+
+    #[test]
+    fn lost_report_switches_to_dead_reckoning_at_once() {
+        let mut e = Engine::new(test_config());
+        let z = Some(Vector3::new(5.0, 0.0, 0.0));
+        for k in 0..100 {
+            if k % 2 == 0 {
+                e.on_tracker(TrackerReport { t: Timestamp(k * 5_000_000 + 1), position: z }).unwrap();
+            }
+            e.on_ahrs(level(k * 5 + 2)).unwrap();
+        }
+        e.on_tracker(TrackerReport { t: Timestamp(500_000_001), position: None }).unwrap();
+        let s = e.on_ahrs(level(502)).unwrap();
+        assert_eq!(s.mode, Mode::DeadReckoning);
+        assert_eq!(e.stats().lost_reports, 1);
+    }
+
+    #[test]
+    fn queue_overflow_keeps_the_newest_reports() {
+        let mut q = ReportQueue::new();
+        for i in 0..(PENDING_CAPACITY as i64 + 5) {
+            q.push(TrackerReport { t: Timestamp(i), position: None });
+        }
+        assert_eq!(q.peek().unwrap().t, Timestamp(5));
+        assert_eq!(q.last().unwrap().t, Timestamp(PENDING_CAPACITY as i64 + 4));
+    }
+
+    #[derive(Debug, Clone)]
+    enum Event {
+        Ahrs { dt_us: u32, h: f64, p: f64, r: f64, f: [f64; 3] },
+        Fix { dt_us: u32, p: [f64; 3] },
+        Lost { dt_us: u32 },
+    }
+
+    fn finite() -> impl Strategy<Value = f64> {
+        prop_oneof![-1e3f64..1e3, -1e9f64..1e9, Just(0.0), -1e-300f64..1e-300]
+    }
+
+    fn event() -> impl Strategy<Value = Event> {
+        prop_oneof![
+            (0u32..200_000, finite(), prop_oneof![3 => -1.5708f64..1.5708, 1 => finite()], finite(), prop::array::uniform3(prop_oneof![3 => -300.0f64..300.0, 1 => finite()]))
+                .prop_map(|(dt_us, h, p, r, f)| Event::Ahrs { dt_us, h, p, r, f }),
+            (0u32..200_000, prop::array::uniform3(prop_oneof![3 => -100.0f64..100.0, 1 => finite()])).prop_map(|(dt_us, p)| Event::Fix { dt_us, p }),
+            (0u32..200_000).prop_map(|dt_us| Event::Lost { dt_us }),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+        /// No NaN for any finite input sequence: every output is either a
+        /// finite valid state or an explicit invalid one.
+        #[test]
+        fn no_nan_for_any_finite_input(events in prop::collection::vec(event(), 1..300)) {
+            let mut e = Engine::new(test_config());
+            let mut t: i64 = 0;
+            for ev in events {
+                match ev {
+                    Event::Ahrs { dt_us, h, p, r, f } => {
+                        t += dt_us as i64 * 1000;
+                        let s = AhrsSample { t: Timestamp(t), attitude: Euler::new(h, p, r), f_b: Vector3::from(f) };
+                        if let Ok(out) = e.on_ahrs(s) {
+                            prop_assert!(!out.sigma.iter().any(|x| x.is_nan()));
+                            prop_assert!(!out.position.iter().any(|x| x.is_nan()));
+                            prop_assert!(!out.velocity.iter().any(|x| x.is_nan()));
+                            if out.mode != Mode::Invalid {
+                                prop_assert!(out.position.iter().all(|x| x.is_finite()));
+                            }
+                        }
+                    }
+                    Event::Fix { dt_us, p } => {
+                        t += dt_us as i64 * 1000;
+                        let _ = e.on_tracker(TrackerReport { t: Timestamp(t), position: Some(Vector3::from(p)) });
+                    }
+                    Event::Lost { dt_us } => {
+                        t += dt_us as i64 * 1000;
+                        let _ = e.on_tracker(TrackerReport { t: Timestamp(t), position: None });
+                    }
+                }
+            }
         }
     }
 }

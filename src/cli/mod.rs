@@ -1,0 +1,52 @@
+//! The command line: one binary, subcommands (INTERFACES.md section 1).
+
+pub mod check_config;
+pub mod replay;
+pub mod simulate;
+
+use crate::error::CliError;
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "trackfuse", version, about = "Fused laser-tracker / AHRS positioning for indoor vehicles")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Offline fusion of recorded AHRS and tracker samples (deterministic).
+    Replay(replay::ReplayArgs),
+    /// Validate a config: exit 0, or print every error with line and column and exit 2.
+    CheckConfig(check_config::CheckConfigArgs),
+    /// Simulated recordings with known truth (A.csv, T.csv, truth.csv, config.toml).
+    Simulate(simulate::SimulateArgs),
+}
+
+/// Runs the command line and returns the process exit code.
+pub fn main() -> i32 {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return code;
+        }
+    };
+    match run(cli.command) {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("trackfuse: {e}");
+            e.exit_code()
+        }
+    }
+}
+
+pub fn run(command: Command) -> Result<(), CliError> {
+    match command {
+        Command::Replay(args) => replay::run(&args),
+        Command::CheckConfig(args) => check_config::run(&args),
+        Command::Simulate(args) => simulate::run(&args),
+    }
+}

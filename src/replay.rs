@@ -1,0 +1,183 @@
+//! `trackfuse replay`: recorded samples through the fusion engine into
+//! OUT.csv, with a summary a person can read. Deterministic: the output
+//! depends on the input files and the config only.
+
+use crate::core::engine::{Engine, EngineConfig, EngineStats, FusedState, Mode};
+use crate::core::time::Timestamp;
+use std::fmt;
+
+/// What happened during a replay, for the closing summary.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ReplaySummary {
+    pub samples: u64,
+    pub tracker_samples: u64,
+    pub dead_reckoning_samples: u64,
+    pub invalid_samples: u64,
+    /// Completed or open dead-reckoning spans: count and the longest, s.
+    pub dead_reckoning_spans: u64,
+    pub longest_dead_reckoning_s: f64,
+    /// Position jumps reported at reacquisition, m.
+    pub jumps_m: Vec<f64>,
+    /// Horizontal sigma claimed at the end of each dead-reckoning span, m.
+    pub sigma_at_span_end_m: Vec<f64>,
+    pub first_t: Option<Timestamp>,
+    pub last_t: Option<Timestamp>,
+    pub engine: EngineStats,
+    pub truth: Option<TruthComparison>,
+    dr_start: Option<Timestamp>,
+    last_state: Option<(Mode, f64)>,
+}
+
+/// Errors against a truth file, horizontal, m.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TruthComparison {
+    pub tracker_sq_sum: f64,
+    pub tracker_n: u64,
+    pub dead_reckoning_sq_sum: f64,
+    pub dead_reckoning_n: u64,
+    pub dead_reckoning_max: f64,
+    /// Error at the end of each dead-reckoning span.
+    pub at_span_end: Vec<f64>,
+    last_dr_error: Option<f64>,
+}
+
+impl ReplaySummary {
+    /// Accounts for one fused state; `error_h` is its horizontal error
+    /// against truth when known.
+    pub fn observe(&mut self, s: &FusedState, error_h: Option<f64>) {
+        self.samples += 1;
+        self.first_t.get_or_insert(s.t);
+        self.last_t = Some(s.t);
+        match s.mode {
+            Mode::Tracker => self.tracker_samples += 1,
+            Mode::DeadReckoning => self.dead_reckoning_samples += 1,
+            Mode::Invalid => self.invalid_samples += 1,
+        }
+        if let Some(j) = s.reacquired_jump_m {
+            self.jumps_m.push(j);
+        }
+        let was_dr = matches!(self.last_state, Some((Mode::DeadReckoning, _)));
+        let is_dr = s.mode == Mode::DeadReckoning;
+        if is_dr && !was_dr {
+            self.dead_reckoning_spans += 1;
+            self.dr_start = Some(s.t);
+        }
+        if is_dr && let Some(start) = self.dr_start {
+            self.longest_dead_reckoning_s = self.longest_dead_reckoning_s.max(s.t.secs_since(start));
+        }
+        if was_dr && !is_dr {
+            if let Some((_, sigma)) = self.last_state {
+                self.sigma_at_span_end_m.push(sigma);
+            }
+            if let Some(t) = self.truth.as_mut()
+                && let Some(e) = t.last_dr_error.take()
+            {
+                t.at_span_end.push(e);
+            }
+        }
+        if let (Some(t), Some(e)) = (self.truth.as_mut(), error_h) {
+            match s.mode {
+                Mode::Tracker => {
+                    t.tracker_sq_sum += e * e;
+                    t.tracker_n += 1;
+                }
+                Mode::DeadReckoning => {
+                    t.dead_reckoning_sq_sum += e * e;
+                    t.dead_reckoning_n += 1;
+                    t.dead_reckoning_max = t.dead_reckoning_max.max(e);
+                    t.last_dr_error = Some(e);
+                }
+                Mode::Invalid => {}
+            }
+        }
+        self.last_state = Some((s.mode, s.sigma_horizontal()));
+    }
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+fn max(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::NAN, f64::max)
+}
+
+fn pct(part: u64, whole: u64) -> f64 {
+    if whole == 0 { 0.0 } else { 100.0 * part as f64 / whole as f64 }
+}
+
+impl fmt::Display for ReplaySummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let span = match (self.first_t, self.last_t) {
+            (Some(a), Some(b)) => b.secs_since(a),
+            _ => 0.0,
+        };
+        let e = &self.engine;
+        writeln!(f, "{} AHRS samples over {:.2} s", self.samples, span)?;
+        writeln!(
+            f,
+            "modes: tracker {:.1} %, dead_reckoning {:.1} % ({} spans, longest {:.2} s), invalid {:.1} %",
+            pct(self.tracker_samples, self.samples),
+            pct(self.dead_reckoning_samples, self.samples),
+            self.dead_reckoning_spans,
+            self.longest_dead_reckoning_s,
+            pct(self.invalid_samples, self.samples)
+        )?;
+        writeln!(
+            f,
+            "fixes: {} accepted, {} rejected by the gate, {} lost reports, {} late; {} position resets",
+            e.fixes_accepted, e.fixes_rejected, e.lost_reports, e.reports_late, e.resets
+        )?;
+        if !self.jumps_m.is_empty() {
+            writeln!(
+                f,
+                "reacquisitions: {}, jump median {:.2} mm, max {:.2} mm",
+                self.jumps_m.len(),
+                median(&self.jumps_m) * 1e3,
+                max(&self.jumps_m) * 1e3
+            )?;
+        }
+        if !self.sigma_at_span_end_m.is_empty() {
+            writeln!(
+                f,
+                "sigma_m at the end of dead reckoning: median {:.2} mm, max {:.2} mm",
+                median(&self.sigma_at_span_end_m) * 1e3,
+                max(&self.sigma_at_span_end_m) * 1e3
+            )?;
+        }
+        if e.ahrs_rejected + e.ahrs_gaps + e.reports_rejected + e.reports_overflowed > 0 {
+            writeln!(
+                f,
+                "input: {} AHRS samples refused, {} AHRS gaps over 0.1 s, {} reports refused, {} overflowed",
+                e.ahrs_rejected, e.ahrs_gaps, e.reports_rejected, e.reports_overflowed
+            )?;
+        }
+        if let Some(t) = &self.truth {
+            let rms = |s: f64, n: u64| if n == 0 { f64::NAN } else { (s / n as f64).sqrt() };
+            write!(f, "against truth (horizontal): tracker RMS {:.3} mm", rms(t.tracker_sq_sum, t.tracker_n) * 1e3)?;
+            if t.dead_reckoning_n > 0 {
+                write!(
+                    f,
+                    "; dead reckoning RMS {:.2} mm, max {:.2} mm, at span end median {:.2} mm",
+                    rms(t.dead_reckoning_sq_sum, t.dead_reckoning_n) * 1e3,
+                    t.dead_reckoning_max * 1e3,
+                    median(&t.at_span_end) * 1e3
+                )?;
+            }
+            writeln!(f)?;
+        }
+        Ok(())
+    }
+}
+
+/// The engine for a replay, with a fresh summary.
+pub fn engine_and_summary(cfg: EngineConfig, with_truth: bool) -> (Engine, ReplaySummary) {
+    let summary = ReplaySummary { truth: with_truth.then(TruthComparison::default), ..Default::default() };
+    (Engine::new(cfg), summary)
+}

@@ -1,0 +1,102 @@
+//! Shared helpers for the integration tests: running scenarios through the
+//! engine and the reference dead-reckoning solutions the filter is judged
+//! against.
+#![allow(dead_code)]
+
+use nalgebra::{Matrix3, Vector3};
+use trackfuse::core::engine::{Engine, EngineConfig, FusedState};
+use trackfuse::core::mechanization::{ForcePolynomial, NavState, advance};
+use trackfuse::fusion_run::fuse_streams;
+use trackfuse::sim::scenario::{Scenario, Simulation};
+
+/// The engine config of a scenario, through the same TOML a user replays
+/// with (`Scenario::config_toml`), so the tests also check that file.
+pub fn engine_config(s: &Scenario) -> EngineConfig {
+    let dir = std::env::temp_dir().join(format!("trackfuse-test-{}-{}-{}", std::process::id(), s.name, s.seed));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("config.toml");
+    std::fs::write(&path, s.config_toml()).unwrap();
+    let cfg = trackfuse::config::load(&path).unwrap_or_else(|e| panic!("scenario config does not load: {e:?}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    cfg.engine_config()
+}
+
+/// Runs the engine over a simulation; returns the state at every AHRS
+/// sample and the reflector covariance there.
+pub fn run_engine(cfg: EngineConfig, sim: &Simulation) -> (Vec<FusedState>, Vec<Option<Matrix3<f64>>>, Engine) {
+    let mut engine = Engine::new(cfg);
+    let mut states = Vec::with_capacity(sim.ahrs.len());
+    let mut covs = Vec::with_capacity(sim.ahrs.len());
+    let mut ti = 0;
+    for a in &sim.ahrs {
+        while ti < sim.tracker.len() && sim.tracker[ti].t <= a.t {
+            let _ = engine.on_tracker(sim.tracker[ti]);
+            ti += 1;
+        }
+        let st = engine.on_ahrs(*a).expect("simulated samples are valid");
+        states.push(st);
+        covs.push(engine.reflector_covariance());
+    }
+    (states, covs, engine)
+}
+
+/// The same through the library's stream merge (what replay uses).
+pub fn run_merged(cfg: EngineConfig, sim: &Simulation) -> (Vec<FusedState>, Engine) {
+    let mut engine = Engine::new(cfg);
+    let mut out = Vec::with_capacity(sim.ahrs.len());
+    fuse_streams::<()>(&mut engine, sim.ahrs.iter().map(|a| Ok(*a)), sim.tracker.iter().map(|r| Ok(*r)), |st| {
+        out.push(*st);
+        Ok(())
+    })
+    .unwrap();
+    (out, engine)
+}
+
+/// Dead reckoning over AHRS samples `i0..=i1` from a given accelerometer
+/// centre position (n) and velocity (g), removing a given bias; returns the
+/// reflector position at `i1`. Uses the measured attitude as it is.
+pub fn dead_reckon(s: &Scenario, sim: &Simulation, i0: usize, i1: usize, p_acc: Vector3<f64>, v_g: Vector3<f64>, bias: Vector3<f64>) -> Vector3<f64> {
+    let earth = s.earth();
+    let f_g = |i: usize| {
+        let c = sim.ahrs[i].attitude.c_b_g();
+        c * (sim.ahrs[i].f_b - bias)
+    };
+    let mut nav = NavState { p_n: p_acc, v_g };
+    for k in i0..i1 {
+        let h = sim.ahrs[k + 1].t.secs_since(sim.ahrs[k].t);
+        let poly = if k == 0 {
+            ForcePolynomial::linear(f_g(k), f_g(k + 1), h)
+        } else {
+            let hp = sim.ahrs[k].t.secs_since(sim.ahrs[k - 1].t);
+            ForcePolynomial::quadratic(f_g(k - 1), hp, f_g(k), f_g(k + 1), h)
+        };
+        advance(&earth, &s.c_g_n, &mut nav, &poly, 0.0, h);
+    }
+    nav.p_n + s.c_g_n * sim.ahrs[i1].attitude.c_b_g() * s.lever_arm_b
+}
+
+/// Index of the last AHRS sample before time `t_s`.
+pub fn last_before(sim: &Simulation, t_s: f64) -> usize {
+    sim.truth.iter().position(|t| t.t_s >= t_s).unwrap_or(sim.truth.len()) - 1
+}
+
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+pub fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let i = ((v.len() - 1) as f64 * p).round() as usize;
+    v[i]
+}
+
+pub fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (mut s, mut n) = (0.0, 0usize);
+    for x in v {
+        s += x * x;
+        n += 1;
+    }
+    (s / n as f64).sqrt()
+}
