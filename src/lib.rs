@@ -4,8 +4,11 @@
 //! estimation, [`files`] the replay file formats, [`sim`] the simulator with
 //! known truth, and [`cli`] the command-line front end.
 
+pub mod config;
 pub mod core;
 pub mod error;
+pub mod files;
 pub mod fusion_run;
 pub mod plot;
+pub mod replay;
 pub mod sim;

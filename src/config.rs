@@ -1,0 +1,2275 @@
+//! The TOML configuration (INTERFACES.md section 3) and the alignment file
+//! that `trackfuse calibrate` writes (section 6).
+//!
+//! Two layers, so that the rest of the program never sees an unchecked
+//! value and the user always sees every mistake at once:
+//!
+//! - private `raw` serde structs mirror the file exactly: every table is
+//!   `deny_unknown_fields`, and every value is wrapped in [`toml::Spanned`]
+//!   so that a range check can name the line and column of the value;
+//! - the public, validated [`Config`] holds typed values (socket addresses,
+//!   protocol enums, rotation matrices) with the documented defaults filled
+//!   in.
+//!
+//! [`load`] goes from text to [`Config`]. A TOML syntax error, an unknown key
+//! or a value of the wrong type stops parsing and is reported alone (there is
+//! no reliable document to check after it); otherwise every semantic problem
+//! is collected and reported together, as `check-config` promises.
+
+use std::fmt;
+use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+use toml::Spanned;
+
+use crate::core::conventions::{nearest_rotation, orthonormality_error};
+use crate::core::earth::Earth;
+use crate::core::engine::EngineConfig;
+use crate::core::filter::NoiseModel;
+use crate::error::{InputError, Location};
+
+/// Standard gravity g0, m/s^2: the unit behind `ug` and `mg` in the noise
+/// keys (a fixed conversion factor, not the site's gravity).
+pub const STANDARD_GRAVITY: f64 = 9.806_65;
+
+/// How far from a proper rotation a matrix given in a file may be, as the
+/// largest entry of `C^T C - I` and as `|det C - 1|`. Files carry rotations
+/// rounded to some digits; anything worse than this is a mistake, not
+/// rounding, and is reported rather than silently projected.
+pub const ROTATION_TOLERANCE: f64 = 1e-5;
+
+// ---------------------------------------------------------------------------
+// The validated configuration.
+// ---------------------------------------------------------------------------
+
+/// A validated configuration, every default filled in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    pub site: SiteConfig,
+    pub alignment: AlignmentConfig,
+    pub fusion: FusionConfig,
+    pub tracker: TrackerConfig,
+    pub ahrs: AhrsConfig,
+    pub output: OutputConfig,
+}
+
+/// `[site]`: where on Earth the tracker stands.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SiteConfig {
+    /// Geodetic latitude, degrees, in (-90, 90). Required.
+    pub latitude_deg: f64,
+    /// Ellipsoidal height, m (default 0).
+    pub height_m: f64,
+    /// Local gravity, m/s^2, overriding the normal-gravity model when given.
+    pub gravity_mps2: Option<f64>,
+}
+
+/// `[alignment]`: `C_g^n`, from the config itself or from an alignment file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AlignmentConfig {
+    /// `C_g^n`, projected onto the exact nearest proper rotation.
+    pub c_g_n: Matrix3<f64>,
+    pub source: AlignmentSource,
+}
+
+/// Where [`AlignmentConfig::c_g_n`] came from (the daemon re-reads a file on
+/// reload).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum AlignmentSource {
+    /// `alignment.c_g_n` in the config.
+    Inline,
+    /// A station of an alignment file; `path` is resolved against the
+    /// config file's directory.
+    File { path: PathBuf, station: String },
+}
+
+/// `[fusion]`: dead-reckoning limits and the filter's noise model, in the
+/// units of the file (see [`Config::engine_config`] for SI).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusionConfig {
+    pub max_dead_reckoning_s: f64,
+    /// Reflector position in b relative to the accelerometer centre, m.
+    pub lever_arm_m: Vector3<f64>,
+    pub tracker_noise_um: f64,
+    pub tracker_noise_um_per_m: f64,
+    pub accel_noise_ug_per_rthz: f64,
+    pub attitude_noise_deg: f64,
+    pub accel_bias_mg: f64,
+    pub accel_bias_walk_ug_per_rts: f64,
+    pub tilt_wander_deg: f64,
+    pub tilt_wander_time_s: f64,
+    pub initial_velocity_sigma_mps: f64,
+    pub gate_sigma: f64,
+    pub reject_reset_s: f64,
+}
+
+impl Default for FusionConfig {
+    /// The defaults documented in `config/trackfuse.toml`.
+    fn default() -> Self {
+        Self {
+            max_dead_reckoning_s: 10.0,
+            lever_arm_m: Vector3::zeros(),
+            tracker_noise_um: 15.0,
+            tracker_noise_um_per_m: 5.0,
+            accel_noise_ug_per_rthz: 100.0,
+            attitude_noise_deg: 0.01,
+            accel_bias_mg: 5.0,
+            accel_bias_walk_ug_per_rts: 10.0,
+            tilt_wander_deg: 0.03,
+            tilt_wander_time_s: 60.0,
+            initial_velocity_sigma_mps: 5.0,
+            gate_sigma: 5.0,
+            reject_reset_s: 0.5,
+        }
+    }
+}
+
+/// `[tracker]`: the laser tracker connection.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackerConfig {
+    /// TCP address the daemon connects to (the tracker or its bridge).
+    pub connect: SocketAddr,
+    pub protocol: TrackerProtocol,
+    /// Unit of the coordinates the tracker sends.
+    pub unit: LengthUnit,
+    /// No fix for this long counts as an occlusion, ms.
+    pub timeout_ms: f64,
+    /// Fixed delay from measurement to arrival, subtracted from its time, ms.
+    pub latency_ms: f64,
+}
+
+impl Default for TrackerConfig {
+    fn default() -> Self {
+        Self {
+            connect: SocketAddr::from(([127, 0, 0, 1], 7000)),
+            protocol: TrackerProtocol::Text,
+            unit: LengthUnit::Millimetre,
+            timeout_ms: 50.0,
+            latency_ms: 0.0,
+        }
+    }
+}
+
+/// `[ahrs]`: the AHRS serial device.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AhrsConfig {
+    pub device: PathBuf,
+    pub baud: u32,
+    pub protocol: AhrsProtocol,
+    pub latency_ms: f64,
+    /// The mounting given in the config; `None` means the protocol's
+    /// default (see [`AhrsConfig::c_s_b`]).
+    pub mounting: Option<Mounting>,
+}
+
+impl Default for AhrsConfig {
+    fn default() -> Self {
+        Self {
+            device: PathBuf::from("/dev/ttyUSB0"),
+            baud: 115_200,
+            protocol: AhrsProtocol::Text,
+            latency_ms: 0.0,
+            mounting: None,
+        }
+    }
+}
+
+impl AhrsConfig {
+    /// The mounting in effect: the configured one, else the protocol's
+    /// default.
+    pub fn mounting(&self) -> Mounting {
+        self.mounting
+            .unwrap_or_else(|| self.protocol.default_mounting())
+    }
+
+    /// `C_s^b` of the mounting in effect: `v^b = C_s^b v^s`.
+    pub fn c_s_b(&self) -> Matrix3<f64> {
+        self.mounting().c_s_b()
+    }
+}
+
+/// `[output]`: the UDP pose stream.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutputConfig {
+    pub listen: SocketAddr,
+    pub rate_hz: f64,
+    pub lease_s: f64,
+    pub max_subscribers: usize,
+    pub allow: Vec<IpNetwork>,
+    pub destinations: Vec<SocketAddr>,
+    pub sick_destinations: Vec<SocketAddr>,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        Self {
+            listen: SocketAddr::from(([0, 0, 0, 0], 7700)),
+            rate_hz: 100.0,
+            lease_s: 10.0,
+            max_subscribers: 32,
+            allow: vec![IpNetwork {
+                addr: IpAddr::from([127, 0, 0, 0]),
+                prefix_len: 8,
+            }],
+            destinations: Vec::new(),
+            sick_destinations: Vec::new(),
+        }
+    }
+}
+
+/// Tracker protocols by their config names (INTERFACES.md section 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TrackerProtocol {
+    Text,
+    Emscon,
+}
+
+impl TrackerProtocol {
+    pub const ALL: [TrackerProtocol; 2] = [TrackerProtocol::Text, TrackerProtocol::Emscon];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TrackerProtocol::Text => "text",
+            TrackerProtocol::Emscon => "emscon",
+        }
+    }
+
+    /// The protocol with this config name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.as_str() == name)
+    }
+}
+
+impl fmt::Display for TrackerProtocol {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// AHRS protocols by their config names (INTERFACES.md section 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum AhrsProtocol {
+    Text,
+    XsensMtData2,
+    VectorNav,
+    WitMotion,
+}
+
+impl AhrsProtocol {
+    pub const ALL: [AhrsProtocol; 4] = [
+        AhrsProtocol::Text,
+        AhrsProtocol::XsensMtData2,
+        AhrsProtocol::VectorNav,
+        AhrsProtocol::WitMotion,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AhrsProtocol::Text => "text",
+            AhrsProtocol::XsensMtData2 => "xsens-mtdata2",
+            AhrsProtocol::VectorNav => "vectornav",
+            AhrsProtocol::WitMotion => "witmotion",
+        }
+    }
+
+    /// The protocol with this config name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.as_str() == name)
+    }
+
+    /// How the device's axes usually sit when nothing else is configured:
+    /// `text` rfu (b itself), Xsens flu, VectorNav frd, WIT-motion rfu (the
+    /// WT901 and JY61 datasheets; other WIT models differ).
+    pub fn default_mounting(self) -> Mounting {
+        match self {
+            AhrsProtocol::Text | AhrsProtocol::WitMotion => Mounting::Rfu,
+            AhrsProtocol::XsensMtData2 => Mounting::Flu,
+            AhrsProtocol::VectorNav => Mounting::Frd,
+        }
+    }
+}
+
+impl fmt::Display for AhrsProtocol {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// `tracker.unit`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum LengthUnit {
+    Millimetre,
+    Metre,
+}
+
+impl LengthUnit {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LengthUnit::Millimetre => "mm",
+            LengthUnit::Metre => "m",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "mm" => Some(LengthUnit::Millimetre),
+            "m" => Some(LengthUnit::Metre),
+            _ => None,
+        }
+    }
+
+    /// Metres per unit: multiply a value in this unit by it to get metres.
+    pub fn metres_per_unit(self) -> f64 {
+        match self {
+            LengthUnit::Millimetre => 1e-3,
+            LengthUnit::Metre => 1.0,
+        }
+    }
+}
+
+/// How an AHRS sits on the vehicle: a preset or the matrix `C_s^b`
+/// (`v^b = C_s^b v^s`; its rows are the b axes written in device axes).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mounting {
+    /// Device x right, y forward, z up: b itself.
+    Rfu,
+    /// Device x forward, y left, z up.
+    Flu,
+    /// Device x forward, y right, z down.
+    Frd,
+    /// Any proper rotation `C_s^b`.
+    Matrix(Matrix3<f64>),
+}
+
+impl Mounting {
+    pub const PRESETS: [(&'static str, Mounting); 3] = [
+        ("rfu", Mounting::Rfu),
+        ("flu", Mounting::Flu),
+        ("frd", Mounting::Frd),
+    ];
+
+    /// A preset by name (`rfu`, `flu`, `frd`).
+    pub fn preset(name: &str) -> Option<Self> {
+        Self::PRESETS
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, m)| *m)
+    }
+
+    /// `C_s^b`.
+    pub fn c_s_b(&self) -> Matrix3<f64> {
+        match self {
+            Mounting::Rfu => Matrix3::identity(),
+            Mounting::Flu => Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0),
+            Mounting::Frd => Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0),
+            Mounting::Matrix(m) => *m,
+        }
+    }
+}
+
+/// Parses what `decode --mounting` takes: a preset name, or a matrix by rows
+/// in TOML array syntax such as `[[0, -1, 0], [1, 0, 0], [0, 0, 1]]`, which
+/// must be a proper rotation (it is projected onto the nearest one).
+impl FromStr for Mounting {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let s = s.trim();
+        if let Some(m) = Mounting::preset(s) {
+            return Ok(m);
+        }
+        #[derive(Deserialize)]
+        struct Wrapper {
+            m: Vec<Vec<f64>>,
+        }
+        let rows = toml::from_str::<Wrapper>(&format!("m = {s}"))
+            .map_err(|_| {
+                format!("{s:?} is not a mounting; expected rfu, flu, frd or a 3x3 matrix by rows")
+            })?
+            .m;
+        check_rotation(&rows).map(Mounting::Matrix)
+    }
+}
+
+/// An IP network in CIDR notation (`127.0.0.0/8`, `fd00::/8`); a bare
+/// address is a network of that one host. Host bits below the prefix are
+/// cleared, as firewall rules do (`10.1.2.3/8` is `10.0.0.0/8`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct IpNetwork {
+    addr: IpAddr,
+    prefix_len: u8,
+}
+
+impl IpNetwork {
+    /// The network containing `addr` with a `prefix_len`-bit prefix; `None`
+    /// if the prefix is longer than the address.
+    pub fn new(addr: IpAddr, prefix_len: u8) -> Option<Self> {
+        let bits = match addr {
+            IpAddr::V4(_) => 32,
+            IpAddr::V6(_) => 128,
+        };
+        if prefix_len > bits {
+            return None;
+        }
+        let addr = match addr {
+            IpAddr::V4(a) => IpAddr::V4(Ipv4Addr::from(u32::from(a) & mask_u32(prefix_len))),
+            IpAddr::V6(a) => IpAddr::V6(Ipv6Addr::from(u128::from(a) & mask_u128(prefix_len))),
+        };
+        Some(Self { addr, prefix_len })
+    }
+
+    pub fn addr(&self) -> IpAddr {
+        self.addr
+    }
+
+    pub fn prefix_len(&self) -> u8 {
+        self.prefix_len
+    }
+
+    /// Whether `ip` is in the network. An IPv4-mapped IPv6 address
+    /// (`::ffff:a.b.c.d`, what a dual-stack socket reports for an IPv4
+    /// peer) matches the IPv4 networks as its IPv4 address.
+    pub fn contains(&self, ip: IpAddr) -> bool {
+        let ip = match ip {
+            IpAddr::V6(v6) => v6.to_ipv4_mapped().map_or(ip, IpAddr::V4),
+            v4 => v4,
+        };
+        match (self.addr, ip) {
+            (IpAddr::V4(net), IpAddr::V4(a)) => {
+                u32::from(a) & mask_u32(self.prefix_len) == u32::from(net)
+            }
+            (IpAddr::V6(net), IpAddr::V6(a)) => {
+                u128::from(a) & mask_u128(self.prefix_len) == u128::from(net)
+            }
+            _ => false,
+        }
+    }
+}
+
+fn mask_u32(prefix_len: u8) -> u32 {
+    u32::MAX
+        .checked_shl(32 - u32::from(prefix_len))
+        .unwrap_or(0)
+}
+
+fn mask_u128(prefix_len: u8) -> u128 {
+    u128::MAX
+        .checked_shl(128 - u32::from(prefix_len))
+        .unwrap_or(0)
+}
+
+impl FromStr for IpNetwork {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let (addr, len) = match s.split_once('/') {
+            Some((a, l)) => (a, Some(l)),
+            None => (s, None),
+        };
+        let addr: IpAddr = addr
+            .parse()
+            .map_err(|_| format!("{addr:?} is not an IP address"))?;
+        let max = if addr.is_ipv4() { 32 } else { 128 };
+        let len = match len {
+            None => max,
+            Some(l) => match l.parse::<u8>() {
+                Ok(n) if n <= max => n,
+                _ => return Err(format!("{l:?} is not a prefix length in 0..={max}")),
+            },
+        };
+        IpNetwork::new(addr, len).ok_or_else(|| format!("prefix length {len} is too long"))
+    }
+}
+
+impl fmt::Display for IpNetwork {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}/{}", self.addr, self.prefix_len)
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Loading.
+// ---------------------------------------------------------------------------
+
+/// Reads, parses and validates the config file at `path`. On failure every
+/// problem found is returned, each with its line and column.
+pub fn load(path: &Path) -> Result<Config, Vec<InputError>> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        vec![file_error(
+            path,
+            format!("cannot read the config file: {e}"),
+        )]
+    })?;
+    parse(&text, path)
+}
+
+/// Parses and validates config text; `path` names the file in messages and
+/// is the base for a relative `alignment.file`.
+pub fn parse(text: &str, path: &Path) -> Result<Config, Vec<InputError>> {
+    let raw: raw::Config = toml::from_str(text).map_err(|e| vec![toml_error(&e, text, path)])?;
+    validate(raw, text, path)
+}
+
+impl Config {
+    /// The engine's configuration in SI units.
+    pub fn engine_config(&self) -> EngineConfig {
+        let f = &self.fusion;
+        let micro_g = 1e-6 * STANDARD_GRAVITY;
+        EngineConfig {
+            earth: Earth::new(
+                self.site.latitude_deg.to_radians(),
+                self.site.height_m,
+                self.site.gravity_mps2,
+            ),
+            c_g_n: self.alignment.c_g_n,
+            lever_arm_b: f.lever_arm_m,
+            tracker_timeout_ns: (self.tracker.timeout_ms * 1e6).round() as i64,
+            max_dead_reckoning_ns: secs_to_ns(f.max_dead_reckoning_s),
+            tracker_noise_m: f.tracker_noise_um * 1e-6,
+            tracker_noise_per_m: f.tracker_noise_um_per_m * 1e-6,
+            gate: f.gate_sigma,
+            reject_reset_ns: secs_to_ns(f.reject_reset_s),
+            noise: NoiseModel {
+                accel_density: f.accel_noise_ug_per_rthz * micro_g,
+                attitude_white: f.attitude_noise_deg.to_radians(),
+                bias_initial: f.accel_bias_mg * 1e-3 * STANDARD_GRAVITY,
+                bias_walk: f.accel_bias_walk_ug_per_rts * micro_g,
+                tilt_sigma: f.tilt_wander_deg.to_radians(),
+                tilt_time: f.tilt_wander_time_s,
+                velocity_initial: f.initial_velocity_sigma_mps,
+            },
+        }
+    }
+}
+
+/// Seconds to whole nanoseconds (`as` saturates; validated values are far
+/// from the limits).
+fn secs_to_ns(s: f64) -> i64 {
+    (s * 1e9).round() as i64
+}
+
+/// The serde mirror of the file: what the user wrote, with its spans.
+mod raw {
+    use super::Spanned;
+    use serde::Deserialize;
+
+    type Num = Option<Spanned<f64>>;
+    type Str = Option<Spanned<String>>;
+    type Rows = Option<Spanned<Vec<Vec<f64>>>>;
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Config {
+        pub site: Site,
+        pub alignment: Spanned<Alignment>,
+        #[serde(default)]
+        pub fusion: Fusion,
+        #[serde(default)]
+        pub tracker: Tracker,
+        #[serde(default)]
+        pub ahrs: Ahrs,
+        #[serde(default)]
+        pub output: Output,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Site {
+        pub latitude_deg: Spanned<f64>,
+        pub height_m: Num,
+        pub gravity_mps2: Num,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Alignment {
+        pub c_g_n: Rows,
+        pub file: Str,
+        pub station: Str,
+    }
+
+    #[derive(Debug, Default, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Fusion {
+        pub max_dead_reckoning_s: Num,
+        pub lever_arm_m: Option<Spanned<Vec<f64>>>,
+        pub tracker_noise_um: Num,
+        pub tracker_noise_um_per_m: Num,
+        pub accel_noise_ug_per_rthz: Num,
+        pub attitude_noise_deg: Num,
+        pub accel_bias_mg: Num,
+        pub accel_bias_walk_ug_per_rts: Num,
+        pub tilt_wander_deg: Num,
+        pub tilt_wander_time_s: Num,
+        pub initial_velocity_sigma_mps: Num,
+        pub gate_sigma: Num,
+        pub reject_reset_s: Num,
+    }
+
+    #[derive(Debug, Default, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Tracker {
+        pub connect: Str,
+        pub protocol: Str,
+        pub unit: Str,
+        pub timeout_ms: Num,
+        pub latency_ms: Num,
+    }
+
+    #[derive(Debug, Default, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Ahrs {
+        pub device: Str,
+        pub baud: Option<Spanned<i64>>,
+        pub protocol: Str,
+        pub latency_ms: Num,
+        pub mounting: Option<Spanned<Mounting>>,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(
+        untagged,
+        expecting = "expected a mounting preset (\"rfu\", \"flu\", \"frd\") or a 3x3 matrix by rows"
+    )]
+    pub enum Mounting {
+        Preset(String),
+        Matrix(Vec<Vec<f64>>),
+    }
+
+    #[derive(Debug, Default, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Output {
+        pub listen: Str,
+        pub rate_hz: Num,
+        pub lease_s: Num,
+        pub max_subscribers: Option<Spanned<i64>>,
+        pub allow: Option<Vec<Spanned<String>>>,
+        pub destinations: Option<Vec<Spanned<String>>>,
+        pub sick_destinations: Option<Vec<Spanned<String>>>,
+    }
+
+    /// The alignment file, as written.
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct AlignmentFile {
+        pub method: super::AlignmentMethod,
+        pub body: Body,
+        pub stations: Vec<Station>,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Body {
+        pub c_t_b: Spanned<Vec<Vec<f64>>>,
+        pub orthogonality_residual: Spanned<f64>,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Station {
+        pub name: Spanned<String>,
+        pub c_g_n: Spanned<Vec<Vec<f64>>>,
+        pub euler_deg: super::AnglesDeg,
+        pub sigma_deg: super::AnglesDeg,
+        pub poses: u32,
+    }
+}
+
+/// Collects problems with their locations in one file.
+struct Checker<'a> {
+    path: &'a Path,
+    text: &'a str,
+    errors: Vec<InputError>,
+}
+
+impl<'a> Checker<'a> {
+    fn new(path: &'a Path, text: &'a str) -> Self {
+        Self {
+            path,
+            text,
+            errors: Vec::new(),
+        }
+    }
+
+    fn push(&mut self, span: Range<usize>, field: &str, message: String) {
+        let (line, column) = line_column(self.text, span.start);
+        self.errors.push(InputError {
+            location: Location::new(self.path, line, column),
+            field: field.to_string(),
+            message,
+        });
+    }
+
+    /// A number: the default when absent, else checked by `ok`;
+    /// `expected` completes "expected ..." in the message.
+    fn number(
+        &mut self,
+        v: &Option<Spanned<f64>>,
+        field: &str,
+        default: f64,
+        ok: impl Fn(f64) -> bool,
+        expected: &str,
+    ) -> f64 {
+        match v {
+            None => default,
+            Some(s) => {
+                let x = *s.get_ref();
+                if !(x.is_finite() && ok(x)) {
+                    self.push(
+                        s.span(),
+                        field,
+                        format!("{x} is out of range; expected {expected}"),
+                    );
+                }
+                x
+            }
+        }
+    }
+
+    /// A positive, finite number.
+    fn positive(&mut self, v: &Option<Spanned<f64>>, field: &str, default: f64, what: &str) -> f64 {
+        self.number(v, field, default, |x| x > 0.0, &format!("{what} > 0"))
+    }
+
+    /// A non-negative, finite number.
+    fn non_negative(
+        &mut self,
+        v: &Option<Spanned<f64>>,
+        field: &str,
+        default: f64,
+        what: &str,
+    ) -> f64 {
+        self.number(v, field, default, |x| x >= 0.0, &format!("{what} >= 0"))
+    }
+
+    /// A 3x3 proper rotation, projected onto the nearest exact one.
+    fn rotation(&mut self, rows: &Spanned<Vec<Vec<f64>>>, field: &str) -> Option<Matrix3<f64>> {
+        match check_rotation(rows.get_ref()) {
+            Ok(m) => Some(m),
+            Err(msg) => {
+                self.push(rows.span(), field, msg);
+                None
+            }
+        }
+    }
+
+    fn socket_addr(&mut self, v: &Spanned<String>, field: &str) -> Option<SocketAddr> {
+        match v.get_ref().trim().parse::<SocketAddr>() {
+            Ok(a) => Some(a),
+            Err(_) => {
+                self.push(
+                    v.span(),
+                    field,
+                    format!("{:?} is not a socket address; expected IP:PORT such as \"127.0.0.1:7000\" or \"[::1]:7000\"", v.get_ref()),
+                );
+                None
+            }
+        }
+    }
+
+    fn socket_addrs(&mut self, v: &Option<Vec<Spanned<String>>>, field: &str) -> Vec<SocketAddr> {
+        v.iter()
+            .flatten()
+            .filter_map(|s| self.socket_addr(s, field))
+            .collect()
+    }
+
+    /// The value if nothing was wrong, else every error: those in this
+    /// file first, in the order of the text (errors found in a file this one
+    /// refers to, such as the alignment file, follow).
+    fn finish<T>(self, value: T) -> Result<T, Vec<InputError>> {
+        if self.errors.is_empty() {
+            Ok(value)
+        } else {
+            self.finish_err()
+        }
+    }
+
+    fn finish_err<T>(mut self) -> Result<T, Vec<InputError>> {
+        let path = self.path;
+        self.errors
+            .sort_by_key(|e| (e.location.file != path, e.location.line, e.location.column));
+        Err(self.errors)
+    }
+}
+
+/// The nearest proper rotation to `m`, or `m` itself when it is already at
+/// least as orthonormal as that (the SVD rounds in the last bit).
+fn exact_rotation(m: &Matrix3<f64>) -> Matrix3<f64> {
+    let r = nearest_rotation(m).rotation;
+    if orthonormality_error(&r) < orthonormality_error(m) {
+        r
+    } else {
+        *m
+    }
+}
+
+/// Checks that `rows` is a 3x3 proper rotation within
+/// [`ROTATION_TOLERANCE`] and returns the exact nearest rotation.
+fn check_rotation(rows: &[Vec<f64>]) -> Result<Matrix3<f64>, String> {
+    if rows.len() != 3 || rows.iter().any(|r| r.len() != 3) {
+        let shape: Vec<String> = rows.iter().map(|r| r.len().to_string()).collect();
+        return Err(format!(
+            "expected a 3x3 matrix given by rows, [[a, b, c], [d, e, f], [g, h, i]]; found {} rows of [{}] numbers",
+            rows.len(),
+            shape.join(", ")
+        ));
+    }
+    for (i, r) in rows.iter().enumerate() {
+        for (j, x) in r.iter().enumerate() {
+            if !x.is_finite() {
+                return Err(format!(
+                    "row {}, column {} is {x}; expected finite numbers",
+                    i + 1,
+                    j + 1
+                ));
+            }
+        }
+    }
+    let m = Matrix3::from_fn(|i, j| rows[i][j]);
+    let ortho = orthonormality_error(&m);
+    let det = m.determinant();
+    let skewed = ortho > ROTATION_TOLERANCE;
+    let off = format!(
+        "C^T C differs from the identity by up to {ortho:.3e} (at most {ROTATION_TOLERANCE:e} allowed)"
+    );
+    if det < 0.0 {
+        let also = if skewed {
+            format!("; also, {off}")
+        } else {
+            String::new()
+        };
+        return Err(format!(
+            "a reflection, not a rotation: the determinant is {det:.9} (expected 1){also}"
+        ));
+    }
+    if skewed || (det - 1.0).abs() > ROTATION_TOLERANCE {
+        return Err(format!(
+            "not a proper rotation: {off}, and the determinant is {det:.9} (expected 1)"
+        ));
+    }
+    Ok(exact_rotation(&m))
+}
+
+fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<InputError>> {
+    let mut c = Checker::new(path, text);
+
+    // [site]
+    let s = &raw.site;
+    let latitude_deg = *s.latitude_deg.get_ref();
+    if !(latitude_deg.is_finite() && latitude_deg > -90.0 && latitude_deg < 90.0) {
+        c.push(
+            s.latitude_deg.span(),
+            "site.latitude_deg",
+            format!("{latitude_deg} is out of range; expected a latitude in (-90, 90) degrees"),
+        );
+    }
+    let height_m = c.number(
+        &s.height_m,
+        "site.height_m",
+        0.0,
+        |_| true,
+        "a finite height in metres",
+    );
+    let gravity_mps2 = s.gravity_mps2.as_ref().map(|g| *g.get_ref());
+    c.number(
+        &s.gravity_mps2,
+        "site.gravity_mps2",
+        0.0,
+        |g| (9.7..=9.9).contains(&g),
+        "a local gravity in [9.7, 9.9] m/s^2",
+    );
+    let site = SiteConfig {
+        latitude_deg,
+        height_m,
+        gravity_mps2,
+    };
+
+    // [alignment]
+    let alignment = validate_alignment(&mut c, &raw.alignment, path);
+
+    // [fusion]
+    let f = &raw.fusion;
+    let d = FusionConfig::default();
+    let lever_arm_m = match &f.lever_arm_m {
+        None => d.lever_arm_m,
+        Some(v) => {
+            let xs = v.get_ref();
+            if xs.len() == 3 && xs.iter().all(|x| x.is_finite()) {
+                Vector3::new(xs[0], xs[1], xs[2])
+            } else {
+                c.push(
+                    v.span(),
+                    "fusion.lever_arm_m",
+                    format!(
+                        "expected 3 finite numbers [x, y, z] in metres; found {} numbers",
+                        xs.len()
+                    ),
+                );
+                d.lever_arm_m
+            }
+        }
+    };
+    let fusion = FusionConfig {
+        max_dead_reckoning_s: c.positive(
+            &f.max_dead_reckoning_s,
+            "fusion.max_dead_reckoning_s",
+            d.max_dead_reckoning_s,
+            "a time in seconds",
+        ),
+        lever_arm_m,
+        tracker_noise_um: c.positive(
+            &f.tracker_noise_um,
+            "fusion.tracker_noise_um",
+            d.tracker_noise_um,
+            "a noise in micrometres",
+        ),
+        tracker_noise_um_per_m: c.non_negative(
+            &f.tracker_noise_um_per_m,
+            "fusion.tracker_noise_um_per_m",
+            d.tracker_noise_um_per_m,
+            "a noise in micrometres per metre",
+        ),
+        accel_noise_ug_per_rthz: c.positive(
+            &f.accel_noise_ug_per_rthz,
+            "fusion.accel_noise_ug_per_rthz",
+            d.accel_noise_ug_per_rthz,
+            "a noise density in ug/sqrt(Hz)",
+        ),
+        attitude_noise_deg: c.positive(
+            &f.attitude_noise_deg,
+            "fusion.attitude_noise_deg",
+            d.attitude_noise_deg,
+            "an angle in degrees",
+        ),
+        accel_bias_mg: c.positive(
+            &f.accel_bias_mg,
+            "fusion.accel_bias_mg",
+            d.accel_bias_mg,
+            "an acceleration in mg",
+        ),
+        accel_bias_walk_ug_per_rts: c.positive(
+            &f.accel_bias_walk_ug_per_rts,
+            "fusion.accel_bias_walk_ug_per_rts",
+            d.accel_bias_walk_ug_per_rts,
+            "a random walk in ug/sqrt(s)",
+        ),
+        tilt_wander_deg: c.positive(
+            &f.tilt_wander_deg,
+            "fusion.tilt_wander_deg",
+            d.tilt_wander_deg,
+            "an angle in degrees",
+        ),
+        tilt_wander_time_s: c.positive(
+            &f.tilt_wander_time_s,
+            "fusion.tilt_wander_time_s",
+            d.tilt_wander_time_s,
+            "a time in seconds",
+        ),
+        initial_velocity_sigma_mps: c.positive(
+            &f.initial_velocity_sigma_mps,
+            "fusion.initial_velocity_sigma_mps",
+            d.initial_velocity_sigma_mps,
+            "a speed in m/s",
+        ),
+        gate_sigma: c.positive(
+            &f.gate_sigma,
+            "fusion.gate_sigma",
+            d.gate_sigma,
+            "a Mahalanobis distance",
+        ),
+        reject_reset_s: c.positive(
+            &f.reject_reset_s,
+            "fusion.reject_reset_s",
+            d.reject_reset_s,
+            "a time in seconds",
+        ),
+    };
+
+    // [tracker]
+    let t = &raw.tracker;
+    let d = TrackerConfig::default();
+    let connect = t
+        .connect
+        .as_ref()
+        .and_then(|v| c.socket_addr(v, "tracker.connect"))
+        .unwrap_or(d.connect);
+    let protocol = match &t.protocol {
+        None => d.protocol,
+        Some(v) => TrackerProtocol::from_name(v.get_ref()).unwrap_or_else(|| {
+            let names: Vec<&str> = TrackerProtocol::ALL.iter().map(|p| p.as_str()).collect();
+            c.push(
+                v.span(),
+                "tracker.protocol",
+                format!(
+                    "{:?} is not a tracker protocol; expected one of {}",
+                    v.get_ref(),
+                    quoted(&names)
+                ),
+            );
+            d.protocol
+        }),
+    };
+    let unit = match &t.unit {
+        None => d.unit,
+        Some(v) => LengthUnit::from_name(v.get_ref()).unwrap_or_else(|| {
+            c.push(
+                v.span(),
+                "tracker.unit",
+                format!("{:?} is not a unit; expected \"mm\" or \"m\"", v.get_ref()),
+            );
+            d.unit
+        }),
+    };
+    let tracker = TrackerConfig {
+        connect,
+        protocol,
+        unit,
+        timeout_ms: c.positive(
+            &t.timeout_ms,
+            "tracker.timeout_ms",
+            d.timeout_ms,
+            "a time in milliseconds",
+        ),
+        latency_ms: c.non_negative(
+            &t.latency_ms,
+            "tracker.latency_ms",
+            d.latency_ms,
+            "a delay in milliseconds",
+        ),
+    };
+
+    // [ahrs]
+    let a = &raw.ahrs;
+    let d = AhrsConfig::default();
+    let device = match &a.device {
+        None => d.device.clone(),
+        Some(v) => {
+            if v.get_ref().trim().is_empty() {
+                c.push(
+                    v.span(),
+                    "ahrs.device",
+                    "empty; expected the path of a serial device".to_string(),
+                );
+            }
+            PathBuf::from(v.get_ref())
+        }
+    };
+    let baud = match &a.baud {
+        None => d.baud,
+        Some(v) => match u32::try_from(*v.get_ref()) {
+            Ok(b) if b > 0 => b,
+            _ => {
+                c.push(
+                    v.span(),
+                    "ahrs.baud",
+                    format!("{} is out of range; expected a baud rate > 0", v.get_ref()),
+                );
+                d.baud
+            }
+        },
+    };
+    let protocol = match &a.protocol {
+        None => d.protocol,
+        Some(v) => AhrsProtocol::from_name(v.get_ref()).unwrap_or_else(|| {
+            let names: Vec<&str> = AhrsProtocol::ALL.iter().map(|p| p.as_str()).collect();
+            c.push(
+                v.span(),
+                "ahrs.protocol",
+                format!(
+                    "{:?} is not an AHRS protocol; expected one of {}",
+                    v.get_ref(),
+                    quoted(&names)
+                ),
+            );
+            d.protocol
+        }),
+    };
+    let mounting = match &a.mounting {
+        None => None,
+        Some(v) => match v.get_ref() {
+            raw::Mounting::Preset(name) => Mounting::preset(name).or_else(|| {
+                c.push(
+                    v.span(),
+                    "ahrs.mounting",
+                    format!("{name:?} is not a mounting preset; expected \"rfu\", \"flu\", \"frd\" or a 3x3 matrix by rows"),
+                );
+                None
+            }),
+            raw::Mounting::Matrix(rows) => match check_rotation(rows) {
+                Ok(m) => Some(Mounting::Matrix(m)),
+                Err(msg) => {
+                    c.push(v.span(), "ahrs.mounting", msg);
+                    None
+                }
+            },
+        },
+    };
+    let ahrs = AhrsConfig {
+        device,
+        baud,
+        protocol,
+        latency_ms: c.non_negative(
+            &a.latency_ms,
+            "ahrs.latency_ms",
+            d.latency_ms,
+            "a delay in milliseconds",
+        ),
+        mounting,
+    };
+
+    // [output]
+    let o = &raw.output;
+    let d = OutputConfig::default();
+    let listen = o
+        .listen
+        .as_ref()
+        .and_then(|v| c.socket_addr(v, "output.listen"))
+        .unwrap_or(d.listen);
+    let max_subscribers = match &o.max_subscribers {
+        None => d.max_subscribers,
+        Some(v) => match usize::try_from(*v.get_ref()) {
+            Ok(n) if n >= 1 => n,
+            _ => {
+                c.push(
+                    v.span(),
+                    "output.max_subscribers",
+                    format!("{} is out of range; expected an integer >= 1", v.get_ref()),
+                );
+                d.max_subscribers
+            }
+        },
+    };
+    let allow = match &o.allow {
+        None => d.allow.clone(),
+        Some(list) => list
+            .iter()
+            .filter_map(|v| match v.get_ref().trim().parse::<IpNetwork>() {
+                Ok(n) => Some(n),
+                Err(why) => {
+                    c.push(
+                        v.span(),
+                        "output.allow",
+                        format!("{:?} is not a network: {why}; expected CIDR notation such as \"192.168.0.0/16\"", v.get_ref()),
+                    );
+                    None
+                }
+            })
+            .collect(),
+    };
+    let output = OutputConfig {
+        listen,
+        rate_hz: c.positive(&o.rate_hz, "output.rate_hz", d.rate_hz, "a rate in Hz"),
+        lease_s: c.positive(&o.lease_s, "output.lease_s", d.lease_s, "a time in seconds"),
+        max_subscribers,
+        allow,
+        destinations: c.socket_addrs(&o.destinations, "output.destinations"),
+        sick_destinations: c.socket_addrs(&o.sick_destinations, "output.sick_destinations"),
+    };
+
+    match alignment {
+        Some(alignment) => c.finish(Config {
+            site,
+            alignment,
+            fusion,
+            tracker,
+            ahrs,
+            output,
+        }),
+        // validate_alignment always records why it has no alignment.
+        None => c.finish_err(),
+    }
+}
+
+/// `[alignment]`: exactly one of `c_g_n` and `file` (with `station`).
+/// Problems in the alignment file itself are reported against that file.
+fn validate_alignment(
+    c: &mut Checker<'_>,
+    al: &Spanned<raw::Alignment>,
+    config_path: &Path,
+) -> Option<AlignmentConfig> {
+    let a = al.get_ref();
+    match (&a.c_g_n, &a.file) {
+        (Some(rows), None) => {
+            if let Some(st) = &a.station {
+                c.push(
+                    st.span(),
+                    "alignment.station",
+                    "only valid together with alignment.file".to_string(),
+                );
+            }
+            let c_g_n = c.rotation(rows, "alignment.c_g_n")?;
+            Some(AlignmentConfig {
+                c_g_n,
+                source: AlignmentSource::Inline,
+            })
+        }
+        (None, Some(file)) => {
+            let Some(station) = &a.station else {
+                c.push(
+                    file.span(),
+                    "alignment.station",
+                    "missing; alignment.file needs alignment.station, the name of the station to use".to_string(),
+                );
+                return None;
+            };
+            let file_path = resolve_relative(config_path, Path::new(file.get_ref()));
+            let text = match std::fs::read_to_string(&file_path) {
+                Ok(t) => t,
+                Err(e) => {
+                    c.push(
+                        file.span(),
+                        "alignment.file",
+                        format!("cannot read {}: {e}", file_path.display()),
+                    );
+                    return None;
+                }
+            };
+            let af = match AlignmentFile::parse(&text, &file_path) {
+                Ok(af) => af,
+                Err(errs) => {
+                    c.errors.extend(errs);
+                    return None;
+                }
+            };
+            let Some(st) = af.station(station.get_ref()) else {
+                let names: Vec<&str> = af.stations.iter().map(|s| s.name.as_str()).collect();
+                c.push(
+                    station.span(),
+                    "alignment.station",
+                    format!(
+                        "no station {:?} in {}; it has {}",
+                        station.get_ref(),
+                        file_path.display(),
+                        quoted(&names)
+                    ),
+                );
+                return None;
+            };
+            // AlignmentFile::parse has checked it is a rotation; make it exact.
+            let c_g_n = exact_rotation(&rows_to_matrix(&st.c_g_n));
+            Some(AlignmentConfig {
+                c_g_n,
+                source: AlignmentSource::File {
+                    path: file_path,
+                    station: station.get_ref().clone(),
+                },
+            })
+        }
+        (Some(rows), Some(file)) => {
+            let start = rows.span().start.max(file.span().start);
+            c.push(
+                start..start,
+                "alignment",
+                "both c_g_n and file are given; expected exactly one (c_g_n, or file with station)"
+                    .to_string(),
+            );
+            None
+        }
+        (None, None) => {
+            c.push(
+                al.span(),
+                "alignment",
+                "expected exactly one of c_g_n, or file with station; found neither".to_string(),
+            );
+            None
+        }
+    }
+}
+
+/// `p` relative to the directory of `base_file`, unless absolute.
+fn resolve_relative(base_file: &Path, p: &Path) -> PathBuf {
+    if p.is_absolute() {
+        return p.to_path_buf();
+    }
+    match base_file.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir.join(p),
+        _ => p.to_path_buf(),
+    }
+}
+
+fn quoted(names: &[&str]) -> String {
+    if names.is_empty() {
+        return "none".to_string();
+    }
+    names
+        .iter()
+        .map(|n| format!("{n:?}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// An error about a whole file (it could not be read): line 1, column 1.
+fn file_error(path: &Path, message: String) -> InputError {
+    InputError {
+        location: Location::new(path, 1, 1),
+        field: String::new(),
+        message,
+    }
+}
+
+/// 1-based line and character column of byte offset `pos` in `text`.
+pub(crate) fn line_column(text: &str, pos: usize) -> (usize, usize) {
+    let mut pos = pos.min(text.len());
+    while !text.is_char_boundary(pos) {
+        pos -= 1;
+    }
+    let before = &text[..pos];
+    let line_start = before.rfind('\n').map_or(0, |i| i + 1);
+    let line = before.bytes().filter(|&b| b == b'\n').count() + 1;
+    (line, before[line_start..].chars().count() + 1)
+}
+
+/// Turns a toml/serde error into an [`InputError`] at its span, with the
+/// dotted key path found from the span and serde's wording adapted to TOML.
+fn toml_error(e: &toml::de::Error, text: &str, path: &Path) -> InputError {
+    let span = e.span().unwrap_or(0..0);
+    let (line, column) = line_column(text, span.start);
+    // An empty span is the document itself (a missing top-level key).
+    let mut field = if span.is_empty() {
+        String::new()
+    } else {
+        key_path_at(text, span.start).unwrap_or_default()
+    };
+    let raw_msg = e.message().trim();
+    let message = if let Some(rest) = raw_msg.strip_prefix("missing field `") {
+        // The span is that of the table missing the key: name the key.
+        let key = rest.split('`').next().unwrap_or_default();
+        field = if field.is_empty() {
+            key.to_string()
+        } else {
+            format!("{field}.{key}")
+        };
+        "required key is missing".to_string()
+    } else if let Some(rest) = raw_msg.strip_prefix("unknown field `") {
+        let expected = rest.split_once(", expected ").map_or("", |(_, x)| x);
+        if expected.is_empty() {
+            "unknown key".to_string()
+        } else {
+            format!("unknown key; expected {expected}")
+        }
+    } else {
+        raw_msg
+            .replace("expected f64", "expected a number")
+            .replace("expected i64", "expected an integer")
+            .replace("expected u32", "expected a non-negative integer")
+            .replace("expected a sequence", "expected an array")
+    };
+    InputError {
+        location: Location::new(path, line, column),
+        field,
+        message,
+    }
+}
+
+/// The dotted key path (`fusion.gate_sigma`, `stations[1].c_g_n`) of the key
+/// or value at byte offset `pos`, or of the innermost table whose header is
+/// there. `None` if the text does not parse or nothing is there.
+fn key_path_at(text: &str, pos: usize) -> Option<String> {
+    use toml::de::{DeTable, DeValue};
+
+    fn contains(span: &Range<usize>, pos: usize) -> bool {
+        span.contains(&pos) || (span.is_empty() && span.start == pos)
+    }
+
+    fn in_value(v: &Spanned<DeValue<'_>>, pos: usize, path: &mut Vec<String>) -> bool {
+        match v.get_ref() {
+            DeValue::Table(t) => in_table(t, pos, path) || contains(&v.span(), pos),
+            DeValue::Array(items) => {
+                for (i, item) in items.iter().enumerate() {
+                    if let DeValue::Table(t) = item.get_ref() {
+                        path.push(format!("[{i}]"));
+                        if in_table(t, pos, path) || contains(&item.span(), pos) {
+                            return true;
+                        }
+                        path.pop();
+                    }
+                }
+                contains(&v.span(), pos)
+            }
+            _ => contains(&v.span(), pos),
+        }
+    }
+
+    fn in_table(t: &DeTable<'_>, pos: usize, path: &mut Vec<String>) -> bool {
+        for (k, v) in t.iter() {
+            path.push(k.get_ref().to_string());
+            if contains(&k.span(), pos) || in_value(v, pos, path) {
+                return true;
+            }
+            path.pop();
+        }
+        false
+    }
+
+    let doc = DeTable::parse(text).ok()?;
+    let mut path = Vec::new();
+    if !in_table(doc.get_ref(), pos, &mut path) {
+        return None;
+    }
+    let mut out = String::new();
+    for p in path {
+        if !out.is_empty() && !p.starts_with('[') {
+            out.push('.');
+        }
+        out.push_str(&p);
+    }
+    Some(out)
+}
+
+// ---------------------------------------------------------------------------
+// The alignment file (INTERFACES.md section 6).
+// ---------------------------------------------------------------------------
+
+/// How `calibrate` estimated the alignment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AlignmentMethod {
+    /// All stations and C_t^b by one least-squares fit.
+    Joint,
+    /// The paper's step-by-step procedure.
+    Paper,
+}
+
+impl AlignmentMethod {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AlignmentMethod::Joint => "joint",
+            AlignmentMethod::Paper => "paper",
+        }
+    }
+}
+
+/// `ALIGN.toml`, the output of `trackfuse calibrate` and an input of the
+/// config's `alignment.file`. Matrices are rows (`m[i][j]` = row i, column
+/// j); `toml::to_string` writes every f64 with full (round-trip) precision.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlignmentFile {
+    pub method: AlignmentMethod,
+    pub body: AlignmentBody,
+    pub stations: Vec<AlignmentStation>,
+}
+
+/// `[body]`: the target-board-to-body rotation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlignmentBody {
+    /// `C_t^b` by rows, a proper rotation.
+    pub c_t_b: [[f64; 3]; 3],
+    /// Orthogonality residual of the raw estimate, before projection.
+    pub orthogonality_residual: f64,
+}
+
+/// One `[[stations]]` entry: one placement of the tracker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlignmentStation {
+    pub name: String,
+    /// `C_g^n` by rows, a proper rotation.
+    pub c_g_n: [[f64; 3]; 3],
+    /// Table 2 angles of `c_g_n` (paper-notes.md), degrees.
+    pub euler_deg: AnglesDeg,
+    /// 1-sigma uncertainty of those angles, degrees.
+    pub sigma_deg: AnglesDeg,
+    /// Pose rows used (0: C_g^n from the turntable rows).
+    pub poses: u32,
+}
+
+/// Yaw, pitch and roll in degrees (written as an inline table).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnglesDeg {
+    pub yaw: f64,
+    pub pitch: f64,
+    pub roll: f64,
+}
+
+impl AlignmentStation {
+    pub fn c_g_n_matrix(&self) -> Matrix3<f64> {
+        rows_to_matrix(&self.c_g_n)
+    }
+}
+
+impl AlignmentBody {
+    pub fn c_t_b_matrix(&self) -> Matrix3<f64> {
+        rows_to_matrix(&self.c_t_b)
+    }
+}
+
+/// A matrix from its rows.
+pub fn rows_to_matrix(rows: &[[f64; 3]; 3]) -> Matrix3<f64> {
+    Matrix3::from_fn(|i, j| rows[i][j])
+}
+
+/// The rows of a matrix.
+pub fn matrix_to_rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
+impl AlignmentFile {
+    /// Reads and checks an alignment file: valid TOML of this layout, every
+    /// matrix a proper rotation within [`ROTATION_TOLERANCE`], station names
+    /// unique and not empty. Errors name the file and line.
+    pub fn load(path: &Path) -> Result<AlignmentFile, Vec<InputError>> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            vec![file_error(
+                path,
+                format!("cannot read the alignment file: {e}"),
+            )]
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// [`AlignmentFile::load`] from text; `path` names the file in messages.
+    pub fn parse(text: &str, path: &Path) -> Result<AlignmentFile, Vec<InputError>> {
+        let raw: raw::AlignmentFile =
+            toml::from_str(text).map_err(|e| vec![toml_error(&e, text, path)])?;
+        let mut c = Checker::new(path, text);
+        // Keep the matrices as written (only checked): the file is the
+        // record of what calibrate produced.
+        fn keep(c: &mut Checker<'_>, rows: &Spanned<Vec<Vec<f64>>>, field: &str) -> [[f64; 3]; 3] {
+            match c.rotation(rows, field) {
+                Some(_) => std::array::from_fn(|i| std::array::from_fn(|j| rows.get_ref()[i][j])),
+                None => [[0.0; 3]; 3],
+            }
+        }
+        let c_t_b = keep(&mut c, &raw.body.c_t_b, "body.c_t_b");
+        let res = &raw.body.orthogonality_residual;
+        if !(res.get_ref().is_finite() && *res.get_ref() >= 0.0) {
+            c.push(
+                res.span(),
+                "body.orthogonality_residual",
+                format!(
+                    "{} is out of range; expected a finite number >= 0",
+                    res.get_ref()
+                ),
+            );
+        }
+        if raw.stations.is_empty() {
+            c.push(
+                0..0,
+                "stations",
+                "no stations; expected at least one [[stations]] table".to_string(),
+            );
+        }
+        let mut stations = Vec::with_capacity(raw.stations.len());
+        for (i, st) in raw.stations.iter().enumerate() {
+            let name = st.name.get_ref();
+            if name.trim().is_empty() {
+                c.push(
+                    st.name.span(),
+                    &format!("stations[{i}].name"),
+                    "empty; expected a station name".to_string(),
+                );
+            } else if raw.stations[..i].iter().any(|o| o.name.get_ref() == name) {
+                c.push(
+                    st.name.span(),
+                    &format!("stations[{i}].name"),
+                    format!("station {name:?} appears more than once"),
+                );
+            }
+            let c_g_n = keep(&mut c, &st.c_g_n, &format!("stations[{i}].c_g_n"));
+            stations.push(AlignmentStation {
+                name: name.clone(),
+                c_g_n,
+                euler_deg: st.euler_deg,
+                sigma_deg: st.sigma_deg,
+                poses: st.poses,
+            });
+        }
+        let body = AlignmentBody {
+            c_t_b,
+            orthogonality_residual: *res.get_ref(),
+        };
+        c.finish(AlignmentFile {
+            method: raw.method,
+            body,
+            stations,
+        })
+    }
+
+    /// The station called `name`.
+    pub fn station(&self, name: &str) -> Option<&AlignmentStation> {
+        self.stations.iter().find(|s| s.name == name)
+    }
+
+    /// The file in exactly the layout of INTERFACES.md section 6, with the
+    /// angle tables inline and a comment per key. (`toml::to_string` of this
+    /// struct gives the same document, but writes `euler_deg` and
+    /// `sigma_deg` as `[stations.euler_deg]` sub-tables, since the toml
+    /// serializer never inlines a struct.) Every value goes through the toml
+    /// value serializer, so strings are escaped and floats keep full
+    /// round-trip precision.
+    pub fn to_toml_string(&self) -> String {
+        use std::fmt::Write;
+        fn value<T: Serialize + ?Sized>(v: &T) -> String {
+            let mut s = String::new();
+            // Serialising plain numbers, strings and arrays cannot fail.
+            let _ = v.serialize(toml::ser::ValueSerializer::new(&mut s));
+            s
+        }
+        // A matrix one row per line, so that a diff shows which row moved.
+        let matrix = |m: &[[f64; 3]; 3]| {
+            let rows: Vec<String> = m.iter().map(|r| format!("    {},\n", value(r))).collect();
+            format!("[\n{}]", rows.concat())
+        };
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "# trackfuse alignment file, written by `trackfuse calibrate`."
+        );
+        let _ = writeln!(s, "method = {}", value(self.method.as_str()));
+        let _ = writeln!(s, "\n[body]");
+        let _ = writeln!(s, "# C_t^b by rows, a proper rotation.");
+        let _ = writeln!(s, "c_t_b = {}", matrix(&self.body.c_t_b));
+        let _ = writeln!(
+            s,
+            "# Orthogonality residual of the raw estimate, before projection."
+        );
+        let _ = writeln!(
+            s,
+            "orthogonality_residual = {}",
+            value(&self.body.orthogonality_residual)
+        );
+        for st in &self.stations {
+            let _ = writeln!(s, "\n[[stations]]");
+            let _ = writeln!(s, "name = {}", value(st.name.as_str()));
+            let _ = writeln!(s, "# C_g^n by rows, a proper rotation.");
+            let _ = writeln!(s, "c_g_n = {}", matrix(&st.c_g_n));
+            let _ = writeln!(
+                s,
+                "# Its Table 2 angles (paper-notes.md) and their 1-sigma uncertainty, degrees."
+            );
+            let _ = writeln!(s, "euler_deg = {}", value(&st.euler_deg));
+            let _ = writeln!(s, "sigma_deg = {}", value(&st.sigma_deg));
+            let _ = writeln!(s, "# Pose rows used (0: C_g^n from the turntable rows).");
+            let _ = writeln!(s, "poses = {}", st.poses);
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::conventions::{Euler, Table2Angles};
+
+    const MINIMAL: &str = "[site]\nlatitude_deg = 39.1\n\n[alignment]\nc_g_n = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n";
+
+    fn p() -> &'static Path {
+        Path::new("test.toml")
+    }
+
+    fn errors(text: &str) -> Vec<InputError> {
+        parse(text, p()).expect_err("config should be rejected")
+    }
+
+    fn one_error(text: &str) -> InputError {
+        let e = errors(text);
+        assert_eq!(e.len(), 1, "{e:#?}");
+        e.into_iter().next().unwrap()
+    }
+
+    /// A scratch directory unique to one test.
+    fn scratch_dir(name: &str) -> PathBuf {
+        let d =
+            std::env::temp_dir().join(format!("trackfuse-config-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn minimal_replay_config_loads_with_defaults() {
+        let c = parse(MINIMAL, p()).unwrap();
+        assert_eq!(
+            c.site,
+            SiteConfig {
+                latitude_deg: 39.1,
+                height_m: 0.0,
+                gravity_mps2: None
+            }
+        );
+        assert!((c.alignment.c_g_n - Matrix3::identity()).amax() < 1e-15);
+        assert_eq!(c.alignment.source, AlignmentSource::Inline);
+        assert_eq!(c.fusion, FusionConfig::default());
+        assert_eq!(c.tracker, TrackerConfig::default());
+        assert_eq!(c.ahrs, AhrsConfig::default());
+        assert_eq!(c.output, OutputConfig::default());
+    }
+
+    #[test]
+    fn defaults_are_the_documented_ones() {
+        let f = FusionConfig::default();
+        assert_eq!(f.max_dead_reckoning_s, 10.0);
+        assert_eq!(f.lever_arm_m, Vector3::zeros());
+        assert_eq!(
+            [
+                f.tracker_noise_um,
+                f.tracker_noise_um_per_m,
+                f.accel_noise_ug_per_rthz,
+                f.attitude_noise_deg,
+                f.accel_bias_mg,
+                f.accel_bias_walk_ug_per_rts,
+                f.tilt_wander_deg,
+                f.tilt_wander_time_s,
+                f.initial_velocity_sigma_mps,
+                f.gate_sigma,
+                f.reject_reset_s
+            ],
+            [15.0, 5.0, 100.0, 0.01, 5.0, 10.0, 0.03, 60.0, 5.0, 5.0, 0.5]
+        );
+        let t = TrackerConfig::default();
+        assert_eq!(t.connect.to_string(), "127.0.0.1:7000");
+        assert_eq!(
+            (t.protocol, t.unit, t.timeout_ms, t.latency_ms),
+            (TrackerProtocol::Text, LengthUnit::Millimetre, 50.0, 0.0)
+        );
+        let a = AhrsConfig::default();
+        assert_eq!(a.device, PathBuf::from("/dev/ttyUSB0"));
+        assert_eq!(
+            (a.baud, a.protocol, a.latency_ms, a.mounting),
+            (115_200, AhrsProtocol::Text, 0.0, None)
+        );
+        assert_eq!(a.c_s_b(), Matrix3::identity());
+        let o = OutputConfig::default();
+        assert_eq!(o.listen.to_string(), "0.0.0.0:7700");
+        assert_eq!((o.rate_hz, o.lease_s, o.max_subscribers), (100.0, 10.0, 32));
+        assert_eq!(o.allow, vec!["127.0.0.0/8".parse::<IpNetwork>().unwrap()]);
+        assert!(o.destinations.is_empty() && o.sick_destinations.is_empty());
+    }
+
+    #[test]
+    fn shipped_annotated_config_matches_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/trackfuse.toml");
+        let c = load(&path).unwrap_or_else(|e| {
+            panic!(
+                "{}",
+                e.iter()
+                    .map(|e| e.to_string())
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            )
+        });
+        assert_eq!(c.fusion, FusionConfig::default());
+        assert_eq!(c.tracker, TrackerConfig::default());
+        assert_eq!(c.ahrs, AhrsConfig::default());
+        assert_eq!(c.output, OutputConfig::default());
+        assert_eq!(c.site.height_m, 0.0);
+        assert_eq!(c.site.gravity_mps2, None);
+    }
+
+    #[test]
+    fn full_config_parses_every_key() {
+        let text = r#"
+[site]
+latitude_deg = -33.9
+height_m = 120.5
+gravity_mps2 = 9.797
+
+[alignment]
+c_g_n = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+
+[fusion]
+max_dead_reckoning_s = 4
+lever_arm_m = [0.1, -0.2, 1.5]
+tracker_noise_um = 20
+gate_sigma = 4.5
+
+[tracker]
+connect = "[::1]:7001"
+protocol = "emscon"
+unit = "m"
+timeout_ms = 80.0
+latency_ms = 2.5
+
+[ahrs]
+device = "/dev/pts/7"
+baud = 921600
+protocol = "xsens-mtdata2"
+latency_ms = 1.0
+
+[output]
+listen = "127.0.0.1:7701"
+rate_hz = 50
+lease_s = 5
+max_subscribers = 4
+allow = ["10.1.2.3/8", "::1", "fd00::/8"]
+destinations = ["239.1.2.3:7800"]
+sick_destinations = ["192.168.0.10:5010", "192.168.0.11:5010"]
+"#;
+        let c = parse(text, p()).unwrap();
+        assert_eq!(c.site.gravity_mps2, Some(9.797));
+        assert!(
+            (c.alignment.c_g_n - Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)).amax()
+                < 1e-15
+        );
+        assert_eq!(c.fusion.lever_arm_m, Vector3::new(0.1, -0.2, 1.5));
+        assert_eq!(c.fusion.max_dead_reckoning_s, 4.0);
+        assert_eq!(c.fusion.tracker_noise_um_per_m, 5.0);
+        assert_eq!(c.tracker.connect.to_string(), "[::1]:7001");
+        assert_eq!(c.tracker.protocol, TrackerProtocol::Emscon);
+        assert_eq!(c.tracker.unit.metres_per_unit(), 1.0);
+        assert_eq!(c.ahrs.baud, 921_600);
+        assert_eq!(c.ahrs.mounting(), Mounting::Flu);
+        assert_eq!(c.output.max_subscribers, 4);
+        assert_eq!(c.output.allow[0].to_string(), "10.0.0.0/8");
+        assert_eq!(c.output.allow[1].to_string(), "::1/128");
+        assert_eq!(c.output.destinations.len(), 1);
+        assert_eq!(c.output.sick_destinations.len(), 2);
+    }
+
+    #[test]
+    fn unknown_key_names_its_line_and_column() {
+        let e = one_error(&format!("{MINIMAL}\n[fusion]\n  gate_sigmaa = 3.0\n"));
+        assert_eq!((e.location.line, e.location.column), (8, 3), "{e}");
+        assert_eq!(e.field, "fusion.gate_sigmaa");
+        assert!(
+            e.message.contains("unknown key") && e.message.contains("`gate_sigma`"),
+            "{e}"
+        );
+        assert_eq!(e.location.file, PathBuf::from("test.toml"));
+        // An unknown table, and an invented section.
+        let e = one_error(&format!("{MINIMAL}[simulator]\nx = 1\n"));
+        assert_eq!(
+            (e.location.line, e.location.column, e.field.as_str()),
+            (6, 2, "simulator"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn wrong_type_names_its_line_and_column() {
+        let e = one_error(
+            "[site]\nlatitude_deg = \"north\"\n[alignment]\nc_g_n = [[1,0,0],[0,1,0],[0,0,1]]\n",
+        );
+        assert_eq!((e.location.line, e.location.column), (2, 16), "{e}");
+        assert_eq!(e.field, "site.latitude_deg");
+        assert!(e.message.contains("expected a number"), "{e}");
+        // Inside a matrix.
+        let e = one_error(
+            "[site]\nlatitude_deg = 1\n[alignment]\nc_g_n = [[1,0,0],[0,1,0],[0,0,\"z\"]] \n",
+        );
+        assert_eq!(
+            (e.location.line, e.location.column, e.field.as_str()),
+            (4, 31, "alignment.c_g_n"),
+            "{e}"
+        );
+        // In an inline table, after a multi-byte character: columns count characters.
+        let e =
+            one_error("alignment = { station = \"é\", c_g_n = \"x\" }\n[site]\nlatitude_deg = 1\n");
+        assert_eq!(
+            (e.location.line, e.location.column, e.field.as_str()),
+            (1, 38, "alignment.c_g_n"),
+            "{e}"
+        );
+        assert!(e.message.contains("expected an array"), "{e}");
+    }
+
+    #[test]
+    fn syntax_error_and_missing_keys() {
+        let e = one_error("[site]\nlatitude_deg = = 1\n");
+        assert_eq!((e.location.line, e.location.column), (2, 16), "{e}");
+        let e = one_error("[site]\nheight_m = 1\n[alignment]\nc_g_n = [[1,0,0],[0,1,0],[0,0,1]]\n");
+        assert_eq!(e.field, "site.latitude_deg", "{e}");
+        assert_eq!(e.location.line, 1);
+        assert!(e.message.contains("required"), "{e}");
+        let e = one_error("[site]\nlatitude_deg = 1\n");
+        assert_eq!(e.field, "alignment", "{e}");
+    }
+
+    #[test]
+    fn non_rotation_is_reported_with_its_line_and_how_far_off() {
+        // Table 2 row 1 of the paper: off orthogonality by about 0.005.
+        let text = "[site]\nlatitude_deg = 39.1\n[alignment]\n\nc_g_n = [[0.757416, -0.651733, 0.024910], [0.654029, 0.758383, 0.001283], [-0.019009, 0.021026, 1.000554]]\n";
+        let e = one_error(text);
+        assert_eq!(
+            (e.location.line, e.location.column, e.field.as_str()),
+            (5, 9, "alignment.c_g_n"),
+            "{e}"
+        );
+        assert!(
+            e.message.contains("not a proper rotation") && e.message.contains("determinant is "),
+            "{e}"
+        );
+        let shown = e.to_string();
+        assert!(
+            shown.starts_with(
+                "test.toml:5:9: alignment.c_g_n: not a proper rotation: C^T C differs"
+            ),
+            "{shown}"
+        );
+        // A reflection.
+        let e = one_error(
+            "[site]\nlatitude_deg = 1\n[alignment]\nc_g_n = [[1,0,0],[0,1,0],[0,0,-1]]\n",
+        );
+        assert!(
+            e.message.contains("reflection") && e.message.contains("-1.0"),
+            "{e}"
+        );
+        // Wrong shape.
+        let e = one_error("[site]\nlatitude_deg = 1\n[alignment]\nc_g_n = [[1,0,0],[0,1,0]]\n");
+        assert!(e.message.contains("3x3"), "{e}");
+        // NaN.
+        let e = one_error(
+            "[site]\nlatitude_deg = 1\n[alignment]\nc_g_n = [[1,0,0],[0,1,0],[0,0,nan]]\n",
+        );
+        assert!(e.message.contains("finite"), "{e}");
+    }
+
+    #[test]
+    fn near_rotation_is_projected_exactly() {
+        let r = Euler::from_deg(-40.77, 0.155, 1.745).c_g_b();
+        let rows: Vec<String> = (0..3)
+            .map(|i| format!("[{:.7}, {:.7}, {:.7}]", r[(i, 0)], r[(i, 1)], r[(i, 2)]))
+            .collect();
+        let text = format!(
+            "[site]\nlatitude_deg = 1\n[alignment]\nc_g_n = [{}]\n",
+            rows.join(", ")
+        );
+        let c = parse(&text, p()).unwrap();
+        assert!(orthonormality_error(&c.alignment.c_g_n) < 1e-15);
+        assert!((c.alignment.c_g_n - r).amax() < 1e-7);
+    }
+
+    #[test]
+    fn every_semantic_problem_is_reported_together() {
+        let text = r#"[site]
+latitude_deg = 95
+height_m = inf
+gravity_mps2 = 10.5
+
+[alignment]
+c_g_n = [[2, 0, 0], [0, 1, 0], [0, 0, 1]]
+station = "hall-a"
+
+[fusion]
+max_dead_reckoning_s = 0
+lever_arm_m = [1, 2]
+gate_sigma = -1
+tilt_wander_time_s = nan
+
+[tracker]
+connect = "localhost"
+protocol = "leica"
+unit = "cm"
+timeout_ms = 0
+
+[ahrs]
+baud = -9600
+protocol = "mti"
+mounting = "up"
+
+[output]
+rate_hz = 0
+lease_s = -1
+max_subscribers = 0
+allow = ["127.0.0.0/8", "10.0.0.0/33", "example.net"]
+destinations = ["1.2.3.4"]
+"#;
+        let errs = errors(text);
+        let expected = [
+            ("site.latitude_deg", 2),
+            ("site.height_m", 3),
+            ("site.gravity_mps2", 4),
+            ("alignment.c_g_n", 7),
+            ("alignment.station", 8),
+            ("fusion.max_dead_reckoning_s", 11),
+            ("fusion.lever_arm_m", 12),
+            ("fusion.gate_sigma", 13),
+            ("fusion.tilt_wander_time_s", 14),
+            ("tracker.connect", 17),
+            ("tracker.protocol", 18),
+            ("tracker.unit", 19),
+            ("tracker.timeout_ms", 20),
+            ("ahrs.baud", 23),
+            ("ahrs.protocol", 24),
+            ("ahrs.mounting", 25),
+            ("output.rate_hz", 28),
+            ("output.lease_s", 29),
+            ("output.max_subscribers", 30),
+            ("output.allow", 31),
+            ("output.allow", 31),
+            ("output.destinations", 32),
+        ];
+        let found: Vec<(&str, usize)> = errs
+            .iter()
+            .map(|e| (e.field.as_str(), e.location.line))
+            .collect();
+        assert_eq!(found, expected, "{errs:#?}");
+        assert_eq!(
+            errs[0].to_string(),
+            "test.toml:2:16: site.latitude_deg: 95 is out of range; expected a latitude in (-90, 90) degrees"
+        );
+        assert!(errs[19].location.column < errs[20].location.column);
+        assert!(
+            errs[10].message.contains("\"text\", \"emscon\""),
+            "{}",
+            errs[10]
+        );
+        assert!(
+            errs[14].message.contains("\"xsens-mtdata2\""),
+            "{}",
+            errs[14]
+        );
+    }
+
+    #[test]
+    fn alignment_needs_exactly_one_source() {
+        let e = one_error("[site]\nlatitude_deg = 1\n[alignment]\n");
+        assert!(e.message.contains("neither"), "{e}");
+        assert_eq!(e.location.line, 3);
+        let e = one_error(
+            "[site]\nlatitude_deg = 1\n[alignment]\nc_g_n = [[1,0,0],[0,1,0],[0,0,1]]\nfile = \"a.toml\"\nstation = \"x\"\n",
+        );
+        assert!(e.message.contains("both"), "{e}");
+        let e = one_error("[site]\nlatitude_deg = 1\n[alignment]\nfile = \"a.toml\"\n");
+        assert_eq!(e.field, "alignment.station", "{e}");
+    }
+
+    fn sample_alignment() -> AlignmentFile {
+        let a = Euler::from_deg(-40.7667, 0.155, 1.745).c_g_b();
+        let b = Euler::from_deg(12.0, -0.5, 0.25).c_g_b();
+        let body = Euler::from_deg(0.3, 0.1, -0.2).c_g_b();
+        let station = |name: &str, m: &Matrix3<f64>, poses| {
+            let ang = Table2Angles::from_c_g_n(m).to_deg();
+            AlignmentStation {
+                name: name.to_string(),
+                c_g_n: matrix_to_rows(m),
+                euler_deg: AnglesDeg {
+                    yaw: ang[0],
+                    pitch: ang[1],
+                    roll: ang[2],
+                },
+                sigma_deg: AnglesDeg {
+                    yaw: 0.029,
+                    pitch: 0.233,
+                    roll: 0.171,
+                },
+                poses,
+            }
+        };
+        AlignmentFile {
+            method: AlignmentMethod::Joint,
+            body: AlignmentBody {
+                c_t_b: matrix_to_rows(&body),
+                orthogonality_residual: 0.0051,
+            },
+            stations: vec![station("hall-a", &a, 12), station("hall \"b\"", &b, 0)],
+        }
+    }
+
+    #[test]
+    fn alignment_file_round_trips_with_full_precision() {
+        let af = sample_alignment();
+        for text in [toml::to_string(&af).unwrap(), af.to_toml_string()] {
+            let back = AlignmentFile::parse(&text, Path::new("ALIGN.toml"))
+                .unwrap_or_else(|e| panic!("{e:?}\n{text}"));
+            assert_eq!(back, af, "{text}");
+        }
+        let text = af.to_toml_string();
+        assert!(
+            text.contains("\n[[stations]]\nname = \"hall-a\"\n# C_g^n by rows, a proper rotation.\nc_g_n = [\n    [0."),
+            "{text}"
+        );
+        assert!(text.contains("euler_deg = { yaw = "), "{text}");
+        assert!(
+            text.contains("method = \"joint\"\n\n[body]\n# C_t^b by rows, a proper rotation.\nc_t_b = [\n    ["),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn config_loads_a_station_from_a_relative_alignment_file() {
+        let dir = scratch_dir("relative");
+        std::fs::create_dir_all(dir.join("cal")).unwrap();
+        let af = sample_alignment();
+        std::fs::write(dir.join("cal/align.toml"), af.to_toml_string()).unwrap();
+        let cfg = dir.join("trackfuse.toml");
+        std::fs::write(&cfg, "[site]\nlatitude_deg = 39.1\n[alignment]\nfile = \"cal/align.toml\"\nstation = \"hall-a\"\n").unwrap();
+        let c = load(&cfg).unwrap();
+        let expected = exact_rotation(&af.stations[0].c_g_n_matrix());
+        assert_eq!(c.alignment.c_g_n, expected);
+        assert_eq!(
+            c.alignment.source,
+            AlignmentSource::File {
+                path: dir.join("cal/align.toml"),
+                station: "hall-a".into()
+            }
+        );
+
+        // A station that is not there: the config's line, and the names.
+        std::fs::write(&cfg, "[site]\nlatitude_deg = 39.1\n[alignment]\nfile = \"cal/align.toml\"\nstation = \"hall-c\"\n").unwrap();
+        let e = load(&cfg).unwrap_err();
+        assert_eq!(e.len(), 1);
+        assert_eq!(
+            (
+                e[0].location.file.clone(),
+                e[0].location.line,
+                e[0].field.as_str()
+            ),
+            (cfg.clone(), 5, "alignment.station")
+        );
+        assert!(
+            e[0].message.contains("\"hall-a\", \"hall \\\"b\\\"\""),
+            "{}",
+            e[0]
+        );
+
+        // A broken alignment file: errors name that file and line.
+        let broken =
+            af.to_toml_string()
+                .replacen("c_g_n = [\n", "c_g_n = [\n    [1.5, 0, 0],\n", 1);
+        std::fs::write(dir.join("cal/align.toml"), &broken).unwrap();
+        std::fs::write(&cfg, "[site]\nlatitude_deg = 39.1\n[alignment]\nfile = \"cal/align.toml\"\nstation = \"hall-a\"\n").unwrap();
+        let e = load(&cfg).unwrap_err();
+        assert_eq!(e[0].location.file, dir.join("cal/align.toml"), "{e:?}");
+        assert!(e[0].location.line > 1);
+
+        // A missing file: reported at alignment.file in the config.
+        std::fs::write(&cfg, "[site]\nlatitude_deg = 39.1\n[alignment]\nfile = \"nope.toml\"\nstation = \"hall-a\"\n").unwrap();
+        let e = load(&cfg).unwrap_err();
+        assert_eq!(
+            (e[0].location.line, e[0].field.as_str()),
+            (4, "alignment.file"),
+            "{e:?}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn alignment_file_errors_have_lines() {
+        let mut af = sample_alignment();
+        af.stations[1].name = "hall-a".into();
+        let text = af.to_toml_string();
+        let e = AlignmentFile::parse(&text, Path::new("A.toml")).unwrap_err();
+        assert_eq!(e.len(), 1, "{e:?}");
+        assert_eq!(e[0].field, "stations[1].name");
+        let line = text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| l.starts_with("name = \"hall-a\""))
+            .nth(1)
+            .unwrap()
+            .0
+            + 1;
+        assert_eq!(e[0].location.line, line);
+        assert!(
+            e[0].to_string().starts_with(&format!(
+                "A.toml:{line}:8: stations[1].name: station \"hall-a\" appears"
+            )),
+            "{}",
+            e[0]
+        );
+        let af = sample_alignment();
+        // An unknown key inside the second station.
+        let text = af.to_toml_string() + "colour = \"red\"\n";
+        let e = AlignmentFile::parse(&text, Path::new("A.toml")).unwrap_err();
+        assert_eq!(e[0].field, "stations[1].colour", "{e:?}");
+        assert_eq!(e[0].location.line, text.lines().count());
+    }
+
+    #[test]
+    fn engine_config_converts_to_si() {
+        let text = format!(
+            "{MINIMAL}[fusion]\nmax_dead_reckoning_s = 2.5\nlever_arm_m = [0.1, 0.2, 0.3]\n\
+             tracker_noise_um = 20\ntracker_noise_um_per_m = 4\naccel_noise_ug_per_rthz = 50\nattitude_noise_deg = 0.02\n\
+             accel_bias_mg = 2\naccel_bias_walk_ug_per_rts = 30\ntilt_wander_deg = 0.05\ntilt_wander_time_s = 120\n\
+             initial_velocity_sigma_mps = 3\ngate_sigma = 6\nreject_reset_s = 0.25\n[tracker]\ntimeout_ms = 40\n"
+        );
+        let c = parse(&text, p()).unwrap();
+        let e = c.engine_config();
+        assert_eq!(e.earth, Earth::new(39.1f64.to_radians(), 0.0, None));
+        assert!((e.c_g_n - Matrix3::identity()).amax() < 1e-15);
+        assert_eq!(e.lever_arm_b, Vector3::new(0.1, 0.2, 0.3));
+        assert_eq!(e.tracker_timeout_ns, 40_000_000);
+        assert_eq!(e.max_dead_reckoning_ns, 2_500_000_000);
+        assert_eq!(e.reject_reset_ns, 250_000_000);
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-15 * b.abs().max(1e-300);
+        assert!(close(e.tracker_noise_m, 20e-6) && close(e.tracker_noise_per_m, 4e-6));
+        assert_eq!(e.gate, 6.0);
+        let n = e.noise;
+        assert!(
+            close(n.accel_density, 50e-6 * 9.80665),
+            "{}",
+            n.accel_density
+        );
+        assert!(close(n.attitude_white, 0.02f64.to_radians()));
+        assert!(close(n.bias_initial, 2e-3 * 9.80665));
+        assert!(close(n.bias_walk, 30e-6 * 9.80665));
+        assert!(close(n.tilt_sigma, 0.05f64.to_radians()));
+        assert_eq!((n.tilt_time, n.velocity_initial), (120.0, 3.0));
+        // A gravity override reaches the Earth model.
+        let c = parse(
+            &MINIMAL.replace(
+                "latitude_deg = 39.1",
+                "latitude_deg = 39.1\ngravity_mps2 = 9.8",
+            ),
+            p(),
+        )
+        .unwrap();
+        assert_eq!(c.engine_config().earth.gravity, 9.8);
+    }
+
+    #[test]
+    fn networks_and_mountings() {
+        let n: IpNetwork = "192.168.1.77/24".parse().unwrap();
+        assert_eq!(n.to_string(), "192.168.1.0/24");
+        assert!(n.contains("192.168.1.200".parse().unwrap()));
+        assert!(!n.contains("192.168.2.1".parse().unwrap()));
+        assert!(n.contains("::ffff:192.168.1.9".parse().unwrap()));
+        assert!(
+            "0.0.0.0/0"
+                .parse::<IpNetwork>()
+                .unwrap()
+                .contains("8.8.8.8".parse().unwrap())
+        );
+        assert!(
+            "fd00::/8"
+                .parse::<IpNetwork>()
+                .unwrap()
+                .contains("fd12::1".parse().unwrap())
+        );
+        for bad in ["10.0.0.0/33", "10.0.0/8", "x", "::/129", "1.2.3.4/"] {
+            assert!(bad.parse::<IpNetwork>().is_err(), "{bad}");
+        }
+        assert_eq!("flu".parse::<Mounting>().unwrap(), Mounting::Flu);
+        let m: Mounting = "[[0, 1, 0], [1, 0, 0], [0, 0, -1]]".parse().unwrap();
+        assert_eq!(m.c_s_b(), Mounting::Frd.c_s_b());
+        assert!(
+            "[[1, 1, 0], [1, 0, 0], [0, 0, -1]]"
+                .parse::<Mounting>()
+                .is_err()
+        );
+        assert!("down".parse::<Mounting>().is_err());
+        // Every preset is a proper rotation; flu maps device forward (x) to b's y.
+        for (_, m) in Mounting::PRESETS {
+            let c = m.c_s_b();
+            assert!(orthonormality_error(&c) == 0.0 && c.determinant() == 1.0);
+        }
+        assert_eq!(Mounting::Flu.c_s_b() * Vector3::x(), Vector3::y());
+        assert_eq!(Mounting::Frd.c_s_b() * Vector3::z(), -Vector3::z());
+        let c = parse(
+            &format!(
+                "{MINIMAL}[ahrs]\nprotocol = \"vectornav\"\nmounting = [[1,0,0],[0,1,0],[0,0,1]]\n"
+            ),
+            p(),
+        )
+        .unwrap();
+        assert_eq!(c.ahrs.c_s_b(), Matrix3::identity());
+        let c = parse(&format!("{MINIMAL}[ahrs]\nprotocol = \"vectornav\"\n"), p()).unwrap();
+        assert_eq!(c.ahrs.mounting(), Mounting::Frd);
+    }
+
+    #[test]
+    fn line_column_counts_characters() {
+        assert_eq!(line_column("ab\ncé=x", 6), (2, 3));
+        assert_eq!(line_column("", 0), (1, 1));
+        assert_eq!(line_column("a\n", 99), (2, 1));
+    }
+}

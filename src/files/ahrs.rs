@@ -1,0 +1,112 @@
+//! `A.csv`: one row per AHRS sample (INTERFACES.md section 2).
+
+use std::fs::File;
+use std::io::{self, BufRead, BufReader, BufWriter, Write};
+use std::path::Path;
+
+use nalgebra::Vector3;
+
+use super::csv::{CsvReader, Numbers, Row, TimeOrder};
+use crate::core::conventions::Euler;
+use crate::core::engine::AhrsSample;
+use crate::error::InputError;
+
+/// The header of `A.csv`.
+pub const AHRS_COLUMNS: [&str; 7] = [
+    "t_s",
+    "heading_deg",
+    "pitch_deg",
+    "roll_deg",
+    "f_x",
+    "f_y",
+    "f_z",
+];
+
+/// Streams [`AhrsSample`]s out of an `A.csv`: eq. 7 angles in degrees, the
+/// specific force in b in m/s^2; `t_s` must increase strictly (the engine
+/// fuses one state per sample and cannot order them itself).
+#[derive(Debug)]
+pub struct AhrsReader<R> {
+    csv: CsvReader<R, 7>,
+    order: TimeOrder,
+}
+
+impl AhrsReader<BufReader<File>> {
+    /// Opens the file at `path`.
+    pub fn open(path: &Path) -> io::Result<Self> {
+        Ok(Self::new(BufReader::new(File::open(path)?), path))
+    }
+}
+
+impl<R: BufRead> AhrsReader<R> {
+    /// Reads from `input`; `path` names the file in error messages.
+    pub fn new(input: R, path: &Path) -> Self {
+        Self {
+            csv: CsvReader::new(input, path, &AHRS_COLUMNS),
+            order: TimeOrder::default(),
+        }
+    }
+
+    pub fn path(&self) -> &Path {
+        self.csv.path()
+    }
+
+    /// The next sample, or the error of the next bad line; `None` at the
+    /// end. After an error the next call goes on with the following line.
+    pub fn next_sample(&mut self) -> Option<Result<AhrsSample, InputError>> {
+        Some(match self.csv.next_row()? {
+            Ok(row) => parse(&row, &mut self.order),
+            Err(e) => Err(e),
+        })
+    }
+}
+
+fn parse(row: &Row<'_, 7>, order: &mut TimeOrder) -> Result<AhrsSample, InputError> {
+    let t = row.time(0)?;
+    order.check(row, 0, t, true)?;
+    let attitude = Euler::from_deg(row.f64(1)?, row.f64(2)?, row.f64(3)?);
+    let f_b = Vector3::new(row.f64(4)?, row.f64(5)?, row.f64(6)?);
+    order.accept(t, row.line_no);
+    Ok(AhrsSample { t, attitude, f_b })
+}
+
+impl<R: BufRead> Iterator for AhrsReader<R> {
+    type Item = Result<AhrsSample, InputError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        self.next_sample()
+    }
+}
+
+/// Writes an `A.csv` (the simulator's output): the header, then one row per
+/// sample, heading in [0, 360) degrees, numbers in shortest round-trip form.
+#[derive(Debug)]
+pub struct AhrsWriter<W: Write> {
+    out: BufWriter<W>,
+    num: Numbers,
+}
+
+impl<W: Write> AhrsWriter<W> {
+    /// Writes the header to `out`.
+    pub fn new(out: W) -> io::Result<Self> {
+        let mut out = BufWriter::new(out);
+        writeln!(out, "{}", AHRS_COLUMNS.join(","))?;
+        Ok(Self {
+            out,
+            num: Numbers::default(),
+        })
+    }
+
+    pub fn write(&mut self, s: &AhrsSample) -> io::Result<()> {
+        let [h, p, r] = s.attitude.to_deg();
+        write!(self.out, "{}", s.t)?;
+        self.num
+            .write_fields(&mut self.out, &[h, p, r, s.f_b.x, s.f_b.y, s.f_b.z])?;
+        self.out.write_all(b"\n")
+    }
+
+    /// Flushes and returns the underlying writer.
+    pub fn finish(self) -> io::Result<W> {
+        self.out.into_inner().map_err(|e| e.into_error())
+    }
+}

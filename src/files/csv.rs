@@ -1,0 +1,377 @@
+//! The line machinery shared by every CSV reader: one reused byte buffer,
+//! `#` comments and blank lines skipped, LF or CRLF, a required header, and
+//! fields split on `,` into a fixed-size array (no allocation per row).
+//!
+//! Errors carry the file, the 1-based line and the 1-based character column
+//! where the offending field starts; columns are only counted when an error
+//! is built, so the happy path never walks a line twice.
+
+use std::io::{self, BufRead};
+use std::path::{Path, PathBuf};
+
+use crate::core::time::{Timestamp, parse_seconds};
+use crate::error::{InputError, Location};
+
+/// Reads the data rows of a CSV file with the exact header `columns`.
+#[derive(Debug)]
+pub(crate) struct CsvReader<R, const N: usize> {
+    input: R,
+    path: PathBuf,
+    columns: &'static [&'static str; N],
+    buf: Vec<u8>,
+    /// Byte range of the current line's text in `buf` (no line ending).
+    text: (usize, usize),
+    line_no: usize,
+    header_done: bool,
+    /// Set after an I/O error or the end of the input: nothing more to read.
+    done: bool,
+}
+
+impl<R: BufRead, const N: usize> CsvReader<R, N> {
+    pub(crate) fn new(input: R, path: &Path, columns: &'static [&'static str; N]) -> Self {
+        Self {
+            input,
+            path: path.to_path_buf(),
+            columns,
+            buf: Vec::with_capacity(256),
+            text: (0, 0),
+            line_no: 0,
+            header_done: false,
+            done: false,
+        }
+    }
+
+    pub(crate) fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The next data row, `None` at the end of the input. An error in one
+    /// row does not stop the reader: the next call reads the next line
+    /// (after an I/O error, though, it returns `None`).
+    pub(crate) fn next_row(&mut self) -> Option<Result<Row<'_, N>, InputError>> {
+        if let Err(e) = self.advance()? {
+            return Some(Err(e));
+        }
+        // `advance` has checked the line is UTF-8.
+        let text = std::str::from_utf8(&self.buf[self.text.0..self.text.1]).unwrap_or_default();
+        Some(Row::split(text, &self.path, self.line_no, self.columns))
+    }
+
+    /// Reads lines until a data line is in `buf` (checking the header on
+    /// the way), an error, or the end.
+    fn advance(&mut self) -> Option<Result<(), InputError>> {
+        loop {
+            if self.done {
+                return None;
+            }
+            self.buf.clear();
+            match self.input.read_until(b'\n', &mut self.buf) {
+                Ok(0) => {
+                    self.done = true;
+                    if !self.header_done {
+                        self.header_done = true;
+                        let message =
+                            format!("no header line; expected `{}`", self.columns.join(","));
+                        return Some(Err(self.error_at(1, 1, "", message)));
+                    }
+                    return None;
+                }
+                Ok(_) => {}
+                Err(e) => {
+                    self.done = true;
+                    return Some(Err(self.error_at(
+                        self.line_no + 1,
+                        1,
+                        "",
+                        format!("cannot read the file: {e}"),
+                    )));
+                }
+            }
+            self.line_no += 1;
+            let mut end = self.buf.len();
+            if end > 0 && self.buf[end - 1] == b'\n' {
+                end -= 1;
+            }
+            if end > 0 && self.buf[end - 1] == b'\r' {
+                end -= 1;
+            }
+            // A UTF-8 byte order mark (spreadsheets write one) on line 1.
+            let start = if self.line_no == 1 && self.buf[..end].starts_with(b"\xEF\xBB\xBF") {
+                3
+            } else {
+                0
+            };
+            let text = match std::str::from_utf8(&self.buf[start..end]) {
+                Ok(t) => t,
+                Err(e) => {
+                    let valid = std::str::from_utf8(&self.buf[start..start + e.valid_up_to()])
+                        .unwrap_or_default();
+                    let column = valid.chars().count() + 1;
+                    return Some(Err(self.error_at(
+                        self.line_no,
+                        column,
+                        "",
+                        "invalid UTF-8; expected text".to_string(),
+                    )));
+                }
+            };
+            let trimmed = text.trim_start();
+            if trimmed.is_empty() || trimmed.starts_with('#') {
+                continue;
+            }
+            self.text = (start, end);
+            if !self.header_done {
+                self.header_done = true;
+                match self.check_header(text) {
+                    Ok(()) => continue,
+                    Err(e) => return Some(Err(e)),
+                }
+            }
+            return Some(Ok(()));
+        }
+    }
+
+    fn check_header(&self, text: &str) -> Result<(), InputError> {
+        let expected = self.columns.join(",");
+        let mut pos = 0;
+        let mut count = 0;
+        for (i, part) in text.split(',').enumerate() {
+            let name = part.trim();
+            let want = self.columns.get(i).copied();
+            if want != Some(name) {
+                let column = char_column(text, pos + leading_space(part));
+                let message = if i == 0 && looks_numeric(name) {
+                    format!("no header line; expected `{expected}` before the first row")
+                } else if let Some(want) = want {
+                    format!(
+                        "header column {} is {name:?}; expected {want:?} (the header is `{expected}`)",
+                        i + 1
+                    )
+                } else {
+                    format!("header has more than {N} columns; expected `{expected}`")
+                };
+                return Err(self.error_at(self.line_no, column, "header", message));
+            }
+            pos += part.len() + 1;
+            count += 1;
+        }
+        if count < N {
+            let message = format!("header has {count} columns, {N} expected: `{expected}`");
+            return Err(self.error_at(self.line_no, text.chars().count() + 1, "header", message));
+        }
+        Ok(())
+    }
+
+    fn error_at(&self, line: usize, column: usize, field: &str, message: String) -> InputError {
+        InputError {
+            location: Location::new(&self.path, line, column),
+            field: field.to_string(),
+            message,
+        }
+    }
+}
+
+/// Whether a would-be header name is really a number (a file without header).
+fn looks_numeric(s: &str) -> bool {
+    !s.is_empty() && (s.parse::<f64>().is_ok() || parse_seconds(s).is_ok())
+}
+
+/// Bytes of white space before a field's text (0 for a blank field, whose
+/// column is then where the field starts).
+fn leading_space(part: &str) -> usize {
+    let rest = part.trim_start();
+    if rest.is_empty() {
+        0
+    } else {
+        part.len() - rest.len()
+    }
+}
+
+/// 1-based character column of byte offset `pos` in `line`.
+pub(crate) fn char_column(line: &str, pos: usize) -> usize {
+    line.get(..pos).map_or(pos, |s| s.chars().count()) + 1
+}
+
+/// A field value for a message: quoted, and cut short if it is long.
+pub(crate) fn show(s: &str) -> String {
+    const MAX: usize = 40;
+    match s.char_indices().nth(MAX) {
+        Some((i, _)) => format!("{:?}...", &s[..i]),
+        None => format!("{s:?}"),
+    }
+}
+
+/// One data line split into its `N` fields (trimmed), with their positions.
+#[derive(Debug)]
+pub(crate) struct Row<'a, const N: usize> {
+    path: &'a Path,
+    pub(crate) line_no: usize,
+    line: &'a str,
+    fields: [&'a str; N],
+    /// Byte offset in `line` where each trimmed field starts.
+    starts: [usize; N],
+    columns: &'static [&'static str; N],
+}
+
+impl<'a, const N: usize> Row<'a, N> {
+    fn split(
+        line: &'a str,
+        path: &'a Path,
+        line_no: usize,
+        columns: &'static [&'static str; N],
+    ) -> Result<Self, InputError> {
+        let mut fields = [""; N];
+        let mut starts = [0; N];
+        let mut count = 0;
+        let mut pos = 0;
+        let mut extra_at = None;
+        for part in line.split(',') {
+            let lead = leading_space(part);
+            if count < N {
+                fields[count] = part.trim();
+                starts[count] = pos + lead;
+            } else if extra_at.is_none() {
+                extra_at = Some(pos + lead);
+            }
+            count += 1;
+            pos += part.len() + 1;
+        }
+        let row = Self {
+            path,
+            line_no,
+            line,
+            fields,
+            starts,
+            columns,
+        };
+        if count < N {
+            let message = format!(
+                "expected {N} fields (`{}`), found {count}",
+                columns.join(",")
+            );
+            let column = line.chars().count() + 1;
+            return Err(row.error_with_column(column, columns[count], message));
+        }
+        if let Some(at) = extra_at {
+            let message = format!(
+                "expected {N} fields (`{}`), found {count}",
+                columns.join(",")
+            );
+            return Err(row.error_with_column(char_column(line, at), "", message));
+        }
+        Ok(row)
+    }
+
+    /// The trimmed text of field `i`.
+    pub(crate) fn str(&self, i: usize) -> &'a str {
+        self.fields[i]
+    }
+
+    /// An error about field `i`.
+    pub(crate) fn error(&self, i: usize, message: String) -> InputError {
+        self.error_with_column(
+            char_column(self.line, self.starts[i]),
+            self.columns[i],
+            message,
+        )
+    }
+
+    fn error_with_column(&self, column: usize, field: &str, message: String) -> InputError {
+        InputError {
+            location: Location::new(self.path, self.line_no, column),
+            field: field.to_string(),
+            message,
+        }
+    }
+
+    /// Field `i` as a finite number.
+    pub(crate) fn f64(&self, i: usize) -> Result<f64, InputError> {
+        let s = self.fields[i];
+        match s.parse::<f64>() {
+            Ok(x) if x.is_finite() => Ok(x),
+            Ok(_) => Err(self.error(i, format!("{} is not a finite number", show(s)))),
+            Err(_) if s.is_empty() => Err(self.error(i, "empty; expected a number".to_string())),
+            Err(_) => Err(self.error(i, format!("{} is not a number", show(s)))),
+        }
+    }
+
+    /// Field `i` as a time stamp (decimal seconds, exact to the nanosecond).
+    pub(crate) fn time(&self, i: usize) -> Result<Timestamp, InputError> {
+        let s = self.fields[i];
+        parse_seconds(s).map_err(|e| {
+            if s.is_empty() {
+                self.error(i, "empty; expected a time in seconds".to_string())
+            } else {
+                self.error(i, format!("{} is not a time stamp: {e}", show(s)))
+            }
+        })
+    }
+}
+
+/// Time-order bookkeeping: the last good row's time and line.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct TimeOrder {
+    last: Option<(Timestamp, usize)>,
+}
+
+impl TimeOrder {
+    /// Checks `t` of field `i` against the previous row: strictly later
+    /// when `strict`, else not earlier.
+    pub(crate) fn check<const N: usize>(
+        &self,
+        row: &Row<'_, N>,
+        i: usize,
+        t: Timestamp,
+        strict: bool,
+    ) -> Result<(), InputError> {
+        if let Some((prev, line)) = self.last {
+            if strict && t <= prev {
+                let message = format!(
+                    "{t} is not after the previous time stamp {prev} (line {line}); time stamps must increase strictly"
+                );
+                return Err(row.error(i, message));
+            }
+            if t < prev {
+                let message = format!(
+                    "{t} is before the previous time stamp {prev} (line {line}); rows must be in time order"
+                );
+                return Err(row.error(i, message));
+            }
+        }
+        Ok(())
+    }
+
+    /// Records the time of a row that was read without error.
+    pub(crate) fn accept(&mut self, t: Timestamp, line: usize) {
+        self.last = Some((t, line));
+    }
+}
+
+/// Formats numbers for the writers: shortest round-trip form (`ryu`), so
+/// the text is exact and the same on every platform; `inf` and `NaN` as
+/// `ryu` spells them. The buffer is reused, nothing is allocated.
+#[derive(Default)]
+pub(crate) struct Numbers(ryu::Buffer);
+
+impl Numbers {
+    #[inline]
+    pub(crate) fn write(&mut self, out: &mut impl io::Write, x: f64) -> io::Result<()> {
+        out.write_all(self.0.format(x).as_bytes())
+    }
+
+    /// `,x` for each `x`.
+    #[inline]
+    pub(crate) fn write_fields(&mut self, out: &mut impl io::Write, xs: &[f64]) -> io::Result<()> {
+        for &x in xs {
+            out.write_all(b",")?;
+            self.write(out, x)?;
+        }
+        Ok(())
+    }
+}
+
+impl std::fmt::Debug for Numbers {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Numbers")
+    }
+}
