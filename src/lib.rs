@@ -4,6 +4,7 @@
 //! estimation, [`files`] the replay file formats, [`sim`] the simulator with
 //! known truth, and [`cli`] the command-line front end.
 
+pub mod cli;
 pub mod config;
 pub mod core;
 pub mod error;

@@ -32,7 +32,12 @@ pub struct PlotDecimator {
 impl PlotDecimator {
     /// A decimator that keeps about `target` points out of `expected`.
     pub fn new(expected: usize, target: usize) -> Self {
-        Self { stride: (expected / target.max(1)).max(1), count: 0, last_mode: None, points: Vec::with_capacity(target + 64) }
+        Self {
+            stride: (expected / target.max(1)).max(1),
+            count: 0,
+            last_mode: None,
+            points: Vec::with_capacity(target + 64),
+        }
     }
 
     pub fn push(&mut self, p: PlotPoint) {
@@ -57,7 +62,9 @@ fn mode_colour(m: Mode) -> RGBColor {
 pub fn write_replay_plot(path: &Path, title: &str, points: &[PlotPoint]) -> Result<(), String> {
     let root = SVGBackend::new(path, (1200, 1000)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| e.to_string())?;
-    let root = root.titled(title, ("sans-serif", 22)).map_err(|e| e.to_string())?;
+    let root = root
+        .titled(title, ("sans-serif", 22))
+        .map_err(|e| e.to_string())?;
     let (top, bottom) = root.split_vertically(560);
     draw_top_view(&top, points).map_err(|e| e.to_string())?;
     draw_time_series(&bottom, points).map_err(|e| e.to_string())?;
@@ -67,7 +74,10 @@ pub fn write_replay_plot(path: &Path, title: &str, points: &[PlotPoint]) -> Resu
 
 type Area<'a> = DrawingArea<SVGBackend<'a>, plotters::coord::Shift>;
 
-fn draw_top_view<'a>(area: &Area<'a>, points: &[PlotPoint]) -> Result<(), Box<dyn std::error::Error + 'a>> {
+fn draw_top_view<'a>(
+    area: &Area<'a>,
+    points: &[PlotPoint],
+) -> Result<(), Box<dyn std::error::Error + 'a>> {
     let valid: Vec<&PlotPoint> = points.iter().filter(|p| p.mode != Mode::Invalid).collect();
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for p in &valid {
@@ -89,7 +99,11 @@ fn draw_top_view<'a>(area: &Area<'a>, points: &[PlotPoint]) -> Result<(), Box<dy
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(xr, yr)?;
-    chart.configure_mesh().x_desc("x [m]").y_desc("y [m]").draw()?;
+    chart
+        .configure_mesh()
+        .x_desc("x [m]")
+        .y_desc("y [m]")
+        .draw()?;
     for mode in [Mode::Tracker, Mode::DeadReckoning] {
         // One polyline per run of this mode.
         let mut runs: Vec<Vec<(f64, f64)>> = Vec::new();
@@ -111,15 +125,24 @@ fn draw_top_view<'a>(area: &Area<'a>, points: &[PlotPoint]) -> Result<(), Box<dy
         for (i, run) in runs.into_iter().enumerate() {
             let series = chart.draw_series(LineSeries::new(run, colour.stroke_width(2)))?;
             if i == 0 {
-                series.label(mode.as_str()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(3)));
+                series.label(mode.as_str()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(3))
+                });
             }
         }
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
     Ok(())
 }
 
-fn draw_time_series<'a>(area: &Area<'a>, points: &[PlotPoint]) -> Result<(), Box<dyn std::error::Error + 'a>> {
+fn draw_time_series<'a>(
+    area: &Area<'a>,
+    points: &[PlotPoint],
+) -> Result<(), Box<dyn std::error::Error + 'a>> {
     let t0 = points.first().map_or(0.0, |p| p.t_s);
     let t1 = points.last().map_or(1.0, |p| p.t_s).max(t0 + 1e-3);
     let finite = |v: f64| v.is_finite() && v > 0.0;
@@ -138,14 +161,22 @@ fn draw_time_series<'a>(area: &Area<'a>, points: &[PlotPoint]) -> Result<(), Box
     }
     let (lo, hi) = ((lo / 2.0).max(1e-9), hi * 2.0);
     let has_truth = points.iter().any(|p| p.error_h.is_some());
-    let caption = if has_truth { "horizontal sigma claimed and error against truth" } else { "horizontal sigma claimed" };
+    let caption = if has_truth {
+        "horizontal sigma claimed and error against truth"
+    } else {
+        "horizontal sigma claimed"
+    };
     let mut chart = ChartBuilder::on(area)
         .caption(caption, ("sans-serif", 18))
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(70)
         .build_cartesian_2d(0.0..(t1 - t0), (lo..hi).log_scale())?;
-    chart.configure_mesh().x_desc("time since start [s]").y_desc("metres (log)").draw()?;
+    chart
+        .configure_mesh()
+        .x_desc("time since start [s]")
+        .y_desc("metres (log)")
+        .draw()?;
     // Occlusions shaded: spans where the mode is dead reckoning.
     let mut start = None;
     let mut spans = Vec::new();
@@ -163,19 +194,35 @@ fn draw_time_series<'a>(area: &Area<'a>, points: &[PlotPoint]) -> Result<(), Box
         spans.push((s, t1 - t0));
     }
     let shade = mode_colour(Mode::DeadReckoning).mix(0.12);
-    chart.draw_series(spans.iter().map(|&(a, b)| Rectangle::new([(a, lo), (b, hi)], shade.filled())))?;
-    let sigma: Vec<(f64, f64)> = points.iter().filter(|p| finite(p.sigma_h)).map(|p| (p.t_s - t0, p.sigma_h)).collect();
+    chart.draw_series(
+        spans
+            .iter()
+            .map(|&(a, b)| Rectangle::new([(a, lo), (b, hi)], shade.filled())),
+    )?;
+    let sigma: Vec<(f64, f64)> = points
+        .iter()
+        .filter(|p| finite(p.sigma_h))
+        .map(|p| (p.t_s - t0, p.sigma_h))
+        .collect();
     chart
         .draw_series(LineSeries::new(sigma, BLUE.stroke_width(2)))?
         .label("sigma_m (1 sigma, horizontal)")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE.stroke_width(3)));
     if has_truth {
-        let err: Vec<(f64, f64)> = points.iter().filter_map(|p| p.error_h.filter(|&e| finite(e)).map(|e| (p.t_s - t0, e))).collect();
+        let err: Vec<(f64, f64)> = points
+            .iter()
+            .filter_map(|p| p.error_h.filter(|&e| finite(e)).map(|e| (p.t_s - t0, e)))
+            .collect();
         chart
             .draw_series(LineSeries::new(err, RED.stroke_width(1)))?
             .label("|error| against truth (horizontal)")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(3)));
     }
-    chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
     Ok(())
 }

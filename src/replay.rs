@@ -4,7 +4,11 @@
 
 use crate::core::engine::{Engine, EngineConfig, EngineStats, FusedState, Mode};
 use crate::core::time::Timestamp;
+use crate::error::CliError;
+use crate::files::{AhrsReader, OutputWriter, TrackerReader};
+use crate::fusion_run::fuse_streams;
 use std::fmt;
+use std::io::{BufRead, Write};
 
 /// What happened during a replay, for the closing summary.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -63,7 +67,8 @@ impl ReplaySummary {
             self.dr_start = Some(s.t);
         }
         if is_dr && let Some(start) = self.dr_start {
-            self.longest_dead_reckoning_s = self.longest_dead_reckoning_s.max(s.t.secs_since(start));
+            self.longest_dead_reckoning_s =
+                self.longest_dead_reckoning_s.max(s.t.secs_since(start));
         }
         if was_dr && !is_dr {
             if let Some((_, sigma)) = self.last_state {
@@ -109,7 +114,11 @@ fn max(v: &[f64]) -> f64 {
 }
 
 fn pct(part: u64, whole: u64) -> f64 {
-    if whole == 0 { 0.0 } else { 100.0 * part as f64 / whole as f64 }
+    if whole == 0 {
+        0.0
+    } else {
+        100.0 * part as f64 / whole as f64
+    }
 }
 
 impl fmt::Display for ReplaySummary {
@@ -159,8 +168,18 @@ impl fmt::Display for ReplaySummary {
             )?;
         }
         if let Some(t) = &self.truth {
-            let rms = |s: f64, n: u64| if n == 0 { f64::NAN } else { (s / n as f64).sqrt() };
-            write!(f, "against truth (horizontal): tracker RMS {:.3} mm", rms(t.tracker_sq_sum, t.tracker_n) * 1e3)?;
+            let rms = |s: f64, n: u64| {
+                if n == 0 {
+                    f64::NAN
+                } else {
+                    (s / n as f64).sqrt()
+                }
+            };
+            write!(
+                f,
+                "against truth (horizontal): tracker RMS {:.3} mm",
+                rms(t.tracker_sq_sum, t.tracker_n) * 1e3
+            )?;
             if t.dead_reckoning_n > 0 {
                 write!(
                     f,
@@ -178,6 +197,33 @@ impl fmt::Display for ReplaySummary {
 
 /// The engine for a replay, with a fresh summary.
 pub fn engine_and_summary(cfg: EngineConfig, with_truth: bool) -> (Engine, ReplaySummary) {
-    let summary = ReplaySummary { truth: with_truth.then(TruthComparison::default), ..Default::default() };
+    let summary = ReplaySummary {
+        truth: with_truth.then(TruthComparison::default),
+        ..Default::default()
+    };
     (Engine::new(cfg), summary)
+}
+
+/// Replays two sample streams through `engine` into `out`, calling
+/// `observe` with every fused state after it is written. Stops at the first
+/// malformed row (an input error naming file, line and column) or write
+/// error.
+pub fn replay<RA: BufRead, RT: BufRead, W: Write>(
+    engine: &mut Engine,
+    ahrs: &mut AhrsReader<RA>,
+    tracker: &mut TrackerReader<RT>,
+    out: &mut OutputWriter<W>,
+    mut observe: impl FnMut(&FusedState),
+) -> Result<(), CliError> {
+    fuse_streams::<CliError>(
+        engine,
+        std::iter::from_fn(|| ahrs.next_sample()).map(|r| r.map_err(CliError::from)),
+        std::iter::from_fn(|| tracker.next_report()).map(|r| r.map_err(CliError::from)),
+        |state| {
+            out.write(state)
+                .map_err(|e| CliError::Runtime(anyhow::anyhow!("cannot write the output: {e}")))?;
+            observe(state);
+            Ok(())
+        },
+    )
 }

@@ -8,7 +8,11 @@ use crate::error::CliError;
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
-#[command(name = "trackfuse", version, about = "Fused laser-tracker / AHRS positioning for indoor vehicles")]
+#[command(
+    name = "trackfuse",
+    version,
+    about = "Fused laser-tracker / AHRS positioning for indoor vehicles"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

@@ -78,7 +78,9 @@ pub fn normal_gravity(latitude: f64, h: f64) -> f64 {
     let s2 = latitude.sin().powi(2);
     let gamma0 = GAMMA_EQUATOR * (1.0 + SOMIGLIANA_K * s2) / (1.0 - WGS84_E2 * s2).sqrt();
     let a = WGS84_A;
-    gamma0 * (1.0 - 2.0 / a * (1.0 + WGS84_F + WGS84_M - 2.0 * WGS84_F * s2) * h + 3.0 * h * h / (a * a))
+    gamma0
+        * (1.0 - 2.0 / a * (1.0 + WGS84_F + WGS84_M - 2.0 * WGS84_F * s2) * h
+            + 3.0 * h * h / (a * a))
 }
 
 #[cfg(test)]
@@ -127,6 +129,9 @@ mod tests {
         let de = ve * v.y - vu * v.z;
         let dn = -ve * v.x - v.y * v.z / rm;
         let du = vu * v.x + v.y * v.y / rm - e.gravity;
-        assert!((a - Vector3::new(de, dn, du)).norm() < 1e-15, "{a} vs {de} {dn} {du}");
+        assert!(
+            (a - Vector3::new(de, dn, du)).norm() < 1e-15,
+            "{a} vs {de} {dn} {du}"
+        );
     }
 }

@@ -193,7 +193,14 @@ struct ReportQueue {
 
 impl ReportQueue {
     fn new() -> Self {
-        Self { buf: [TrackerReport { t: Timestamp(0), position: None }; PENDING_CAPACITY], head: 0, len: 0 }
+        Self {
+            buf: [TrackerReport {
+                t: Timestamp(0),
+                position: None,
+            }; PENDING_CAPACITY],
+            head: 0,
+            len: 0,
+        }
     }
     fn push(&mut self, r: TrackerReport) -> bool {
         let overflow = self.len == PENDING_CAPACITY;
@@ -229,7 +236,13 @@ struct Solution {
 
 impl Solution {
     fn is_healthy(&self) -> bool {
-        self.filter.is_healthy() && self.nav.p_n.iter().chain(self.nav.v_g.iter()).all(|x| x.is_finite() && x.abs() < 1e7)
+        self.filter.is_healthy()
+            && self
+                .nav
+                .p_n
+                .iter()
+                .chain(self.nav.v_g.iter())
+                .all(|x| x.is_finite() && x.abs() < 1e7)
     }
 }
 
@@ -304,7 +317,9 @@ impl Engine {
 
     /// Estimated accelerometer bias (b, m/s^2) and tilt error (E, N, rad).
     pub fn error_estimates(&self) -> Option<(Vector3<f64>, nalgebra::Vector2<f64>)> {
-        self.solution.as_ref().map(|s| (s.filter.bias, s.filter.tilt))
+        self.solution
+            .as_ref()
+            .map(|s| (s.filter.bias, s.filter.tilt))
     }
 
     /// Covariance of the reflector position in n, m^2, at the last sample.
@@ -329,7 +344,9 @@ impl Engine {
             }
         }
         let floor = self.pending.last().map(|r| r.t).or(self.last_report_t);
-        if floor.is_some_and(|f| report.t < f) || self.solution.as_ref().is_some_and(|s| report.t < s.t) {
+        if floor.is_some_and(|f| report.t < f)
+            || self.solution.as_ref().is_some_and(|s| report.t < s.t)
+        {
             self.stats.reports_late += 1;
             return Err(InputError::NotAfterPrevious);
         }
@@ -343,11 +360,17 @@ impl Engine {
     /// returns the state at the sample's time.
     pub fn on_ahrs(&mut self, sample: AhrsSample) -> Result<FusedState, InputError> {
         let a = sample.attitude;
-        if !(a.heading.is_finite() && a.pitch.is_finite() && a.roll.is_finite() && sample.f_b.iter().all(|x| x.is_finite())) {
+        if !(a.heading.is_finite()
+            && a.pitch.is_finite()
+            && a.roll.is_finite()
+            && sample.f_b.iter().all(|x| x.is_finite()))
+        {
             self.stats.ahrs_rejected += 1;
             return Err(InputError::NonFinite);
         }
-        if sample.f_b.norm() > MAX_SPECIFIC_FORCE || a.pitch.abs() > std::f64::consts::FRAC_PI_2 + 1e-9 {
+        if sample.f_b.norm() > MAX_SPECIFIC_FORCE
+            || a.pitch.abs() > std::f64::consts::FRAC_PI_2 + 1e-9
+        {
             self.stats.ahrs_rejected += 1;
             return Err(InputError::OutOfRange);
         }
@@ -356,7 +379,11 @@ impl Engine {
             return Err(InputError::NotAfterPrevious);
         }
         self.stats.ahrs_samples += 1;
-        let node = Node { t: sample.t, c_b_g: a.c_b_g(), f_b: sample.f_b };
+        let node = Node {
+            t: sample.t,
+            c_b_g: a.c_b_g(),
+            f_b: sample.f_b,
+        };
         self.jump = None;
         match self.cur {
             None => self.first_sample(node),
@@ -404,19 +431,42 @@ impl Engine {
         Vector3::repeat(s * s + lever * lever)
     }
 
-    fn initialise(&mut self, t_state: Timestamp, t_fix: Timestamp, z: Vector3<f64>, lever_g: Vector3<f64>, extra_var: f64) {
+    fn initialise(
+        &mut self,
+        t_state: Timestamp,
+        t_fix: Timestamp,
+        z: Vector3<f64>,
+        lever_g: Vector3<f64>,
+        extra_var: f64,
+    ) {
         let var = self.fix_variance(&z) + Vector3::repeat(extra_var);
         let filter = ErrorStateFilter::new(self.cfg.noise, var);
         let p_n = z - self.cfg.c_g_n * lever_g;
-        self.solution = Some(Solution { t: t_state, nav: NavState { p_n, v_g: Vector3::zeros() }, filter });
+        self.solution = Some(Solution {
+            t: t_state,
+            nav: NavState {
+                p_n,
+                v_g: Vector3::zeros(),
+            },
+            filter,
+        });
         self.stats.fixes_accepted += 1;
-        self.last_fix = Some(LastFix { t: t_fix, offset: Vector3::zeros(), post_var: var, fix_var: var });
+        self.last_fix = Some(LastFix {
+            t: t_fix,
+            offset: Vector3::zeros(),
+            post_var: var,
+            fix_var: var,
+        });
         self.lost_since_fix = false;
         self.reject_streak = None;
         self.needs_reinit = false;
     }
 
-    fn corrected_force(&self, filter: Option<&ErrorStateFilter>, n: &Node) -> (Matrix3<f64>, Vector3<f64>) {
+    fn corrected_force(
+        &self,
+        filter: Option<&ErrorStateFilter>,
+        n: &Node,
+    ) -> (Matrix3<f64>, Vector3<f64>) {
         match filter {
             Some(f) => {
                 let c = f.corrected(&n.c_b_g);
@@ -451,7 +501,11 @@ impl Engine {
             lever_k: cur.c_b_g * self.cfg.lever_arm_b,
             lever_next: next.c_b_g * self.cfg.lever_arm_b,
             c_b_n_next: self.cfg.c_g_n * c_next,
-            extra_velocity_var: if gap { (AHRS_GAP_ACCEL_SIGMA * h).powi(2) } else { 0.0 },
+            extra_velocity_var: if gap {
+                (AHRS_GAP_ACCEL_SIGMA * h).powi(2)
+            } else {
+                0.0
+            },
         }
     }
 
@@ -483,7 +537,9 @@ impl Engine {
                         // First fix: initialise at its time.
                         let lever = iv.lever_at(r.t);
                         let t_state = if r.t < iv.t_k { iv.t_k } else { r.t };
-                        let extra = (self.cfg.noise.velocity_initial * iv.t_k.secs_since(r.t).max(0.0)).powi(2);
+                        let extra = (self.cfg.noise.velocity_initial
+                            * iv.t_k.secs_since(r.t).max(0.0))
+                        .powi(2);
                         self.initialise(t_state, r.t, z, lever, extra);
                         iv = self.build_interval(&cur, &next);
                     } else {
@@ -509,7 +565,9 @@ impl Engine {
     /// Moves the solution from its time to `t` within the interval.
     fn advance_to(&mut self, t: Timestamp, iv: &Interval) {
         let cfg = &self.cfg;
-        let Some(s) = self.solution.as_mut() else { return };
+        let Some(s) = self.solution.as_mut() else {
+            return;
+        };
         if t <= s.t {
             return;
         }
@@ -517,7 +575,8 @@ impl Engine {
         let d = t.secs_since(s.t);
         advance(&cfg.earth, &cfg.c_g_n, &mut s.nav, &iv.force, tau0, d);
         let f_mid = iv.force.at(tau0 + 0.5 * d);
-        s.filter.propagate(d, &iv.c_b_n_next, &cfg.c_g_n, &f_mid, iv.h);
+        s.filter
+            .propagate(d, &iv.c_b_n_next, &cfg.c_g_n, &f_mid, iv.h);
         s.t = t;
     }
 
@@ -536,7 +595,9 @@ impl Engine {
             Some(f) => self.lost_since_fix || t.nanos() - f.t.nanos() > self.cfg.tracker_timeout_ns,
             None => true,
         };
-        let Some(s) = self.solution.as_mut() else { return false };
+        let Some(s) = self.solution.as_mut() else {
+            return false;
+        };
         let predicted = s.nav.p_n + c_g_n * lever_g;
         let residual = z - predicted;
         let inn = s.filter.innovation(residual, &r, &cols);
@@ -549,7 +610,8 @@ impl Engine {
                 None => (t, 1),
             };
             self.reject_streak = Some((start, count));
-            let persistent = count >= REJECT_RESET_MIN_FIXES && t.nanos() - start.nanos() >= self.cfg.reject_reset_ns;
+            let persistent = count >= REJECT_RESET_MIN_FIXES
+                && t.nanos() - start.nanos() >= self.cfg.reject_reset_ns;
             if !persistent {
                 return false;
             }
@@ -571,7 +633,10 @@ impl Engine {
             // from this fix.
             let noise = s.filter.noise;
             s.filter = ErrorStateFilter::new(noise, r);
-            s.nav = NavState { p_n: z - c_g_n * lever_g, v_g: Vector3::zeros() };
+            s.nav = NavState {
+                p_n: z - c_g_n * lever_g,
+                v_g: Vector3::zeros(),
+            };
             self.stats.resets += 1;
         }
         // The tilt estimate moved: the lever arm in g moves with it.
@@ -584,7 +649,12 @@ impl Engine {
             let jump = residual.norm();
             self.jump = Some(self.jump.map_or(jump, |j: f64| j.max(jump)));
         }
-        self.last_fix = Some(LastFix { t, offset: z - post, post_var: post_cov.diagonal(), fix_var: r });
+        self.last_fix = Some(LastFix {
+            t,
+            offset: z - post,
+            post_var: post_cov.diagonal(),
+            fix_var: r,
+        });
         self.lost_since_fix = false;
         self.reject_streak = None;
         self.needs_reinit = false;
@@ -674,7 +744,11 @@ mod tests {
     }
 
     fn level(t_ms: i64) -> AhrsSample {
-        AhrsSample { t: Timestamp(t_ms * 1_000_000), attitude: Euler::default(), f_b: Vector3::new(0.0, 0.0, 9.80) }
+        AhrsSample {
+            t: Timestamp(t_ms * 1_000_000),
+            attitude: Euler::default(),
+            f_b: Vector3::new(0.0, 0.0, 9.80),
+        }
     }
 
     #[test]
@@ -683,7 +757,11 @@ mod tests {
         let s = e.on_ahrs(level(0)).unwrap();
         assert_eq!(s.mode, Mode::Invalid);
         assert!(s.sigma.x.is_infinite());
-        e.on_tracker(TrackerReport { t: Timestamp(3_000_000), position: Some(Vector3::new(1.0, 2.0, 3.0)) }).unwrap();
+        e.on_tracker(TrackerReport {
+            t: Timestamp(3_000_000),
+            position: Some(Vector3::new(1.0, 2.0, 3.0)),
+        })
+        .unwrap();
         let s = e.on_ahrs(level(5)).unwrap();
         assert_eq!(s.mode, Mode::Tracker);
         assert!((s.position - Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-3);
@@ -697,7 +775,10 @@ mod tests {
         let mut bad = level(20);
         bad.f_b.x = f64::NAN;
         assert_eq!(e.on_ahrs(bad), Err(InputError::NonFinite));
-        let bad_fix = TrackerReport { t: Timestamp(30_000_000), position: Some(Vector3::new(f64::INFINITY, 0.0, 0.0)) };
+        let bad_fix = TrackerReport {
+            t: Timestamp(30_000_000),
+            position: Some(Vector3::new(f64::INFINITY, 0.0, 0.0)),
+        };
         assert_eq!(e.on_tracker(bad_fix), Err(InputError::NonFinite));
         assert_eq!(e.stats().ahrs_rejected, 2);
         assert_eq!(e.stats().reports_rejected, 1);
@@ -710,11 +791,19 @@ mod tests {
         let z = Some(Vector3::new(5.0, 0.0, 0.0));
         for k in 0..100 {
             if k % 2 == 0 {
-                e.on_tracker(TrackerReport { t: Timestamp(k * 5_000_000 + 1), position: z }).unwrap();
+                e.on_tracker(TrackerReport {
+                    t: Timestamp(k * 5_000_000 + 1),
+                    position: z,
+                })
+                .unwrap();
             }
             e.on_ahrs(level(k * 5 + 2)).unwrap();
         }
-        e.on_tracker(TrackerReport { t: Timestamp(500_000_001), position: None }).unwrap();
+        e.on_tracker(TrackerReport {
+            t: Timestamp(500_000_001),
+            position: None,
+        })
+        .unwrap();
         let s = e.on_ahrs(level(502)).unwrap();
         assert_eq!(s.mode, Mode::DeadReckoning);
         assert_eq!(e.stats().lost_reports, 1);
@@ -724,7 +813,10 @@ mod tests {
     fn queue_overflow_keeps_the_newest_reports() {
         let mut q = ReportQueue::new();
         for i in 0..(PENDING_CAPACITY as i64 + 5) {
-            q.push(TrackerReport { t: Timestamp(i), position: None });
+            q.push(TrackerReport {
+                t: Timestamp(i),
+                position: None,
+            });
         }
         assert_eq!(q.peek().unwrap().t, Timestamp(5));
         assert_eq!(q.last().unwrap().t, Timestamp(PENDING_CAPACITY as i64 + 4));
@@ -732,9 +824,20 @@ mod tests {
 
     #[derive(Debug, Clone)]
     enum Event {
-        Ahrs { dt_us: u32, h: f64, p: f64, r: f64, f: [f64; 3] },
-        Fix { dt_us: u32, p: [f64; 3] },
-        Lost { dt_us: u32 },
+        Ahrs {
+            dt_us: u32,
+            h: f64,
+            p: f64,
+            r: f64,
+            f: [f64; 3],
+        },
+        Fix {
+            dt_us: u32,
+            p: [f64; 3],
+        },
+        Lost {
+            dt_us: u32,
+        },
     }
 
     fn finite() -> impl Strategy<Value = f64> {
@@ -743,9 +846,19 @@ mod tests {
 
     fn event() -> impl Strategy<Value = Event> {
         prop_oneof![
-            (0u32..200_000, finite(), prop_oneof![3 => -1.5708f64..1.5708, 1 => finite()], finite(), prop::array::uniform3(prop_oneof![3 => -300.0f64..300.0, 1 => finite()]))
+            (
+                0u32..200_000,
+                finite(),
+                prop_oneof![3 => -std::f64::consts::FRAC_PI_2..std::f64::consts::FRAC_PI_2, 1 => finite()],
+                finite(),
+                prop::array::uniform3(prop_oneof![3 => -300.0f64..300.0, 1 => finite()])
+            )
                 .prop_map(|(dt_us, h, p, r, f)| Event::Ahrs { dt_us, h, p, r, f }),
-            (0u32..200_000, prop::array::uniform3(prop_oneof![3 => -100.0f64..100.0, 1 => finite()])).prop_map(|(dt_us, p)| Event::Fix { dt_us, p }),
+            (
+                0u32..200_000,
+                prop::array::uniform3(prop_oneof![3 => -100.0f64..100.0, 1 => finite()])
+            )
+                .prop_map(|(dt_us, p)| Event::Fix { dt_us, p }),
             (0u32..200_000).prop_map(|dt_us| Event::Lost { dt_us }),
         ]
     }

@@ -89,7 +89,12 @@ impl ErrorStateFilter {
         for i in 0..2 {
             cov[(PSI + i, PSI + i)] = noise.tilt_sigma.powi(2);
         }
-        Self { cov, bias: Vector3::zeros(), tilt: Vector2::zeros(), noise }
+        Self {
+            cov,
+            bias: Vector3::zeros(),
+            tilt: Vector2::zeros(),
+            noise,
+        }
     }
 
     /// The attitude `C_b^g` corrected for the estimated tilt error:
@@ -113,7 +118,14 @@ impl ErrorStateFilter {
     /// attitude in n, `f_g` the specific force in g, `sample_interval` the
     /// AHRS interval the step belongs to (the tilt white noise is per sample).
     #[inline]
-    pub fn propagate(&mut self, d: f64, c_b_n: &Matrix3<f64>, c_g_n: &Matrix3<f64>, f_g: &Vector3<f64>, sample_interval: f64) {
+    pub fn propagate(
+        &mut self,
+        d: f64,
+        c_b_n: &Matrix3<f64>,
+        c_g_n: &Matrix3<f64>,
+        f_g: &Vector3<f64>,
+        sample_interval: f64,
+    ) {
         if d <= 0.0 {
             return;
         }
@@ -123,14 +135,20 @@ impl ErrorStateFilter {
         // M = E P, E = Phi - I (rows 0..3: d on the velocity rows; rows 3..6:
         // G on the bias and tilt rows; rows 9..11: (decay - 1) on the tilt).
         let mut m = Cov::zeros();
-        m.fixed_view_mut::<3, N>(P, 0).copy_from(&(p.fixed_view::<3, N>(V, 0) * d));
-        m.fixed_view_mut::<3, N>(V, 0).copy_from(&(g * p.fixed_view::<5, N>(B, 0)));
-        m.fixed_view_mut::<2, N>(PSI, 0).copy_from(&(p.fixed_view::<2, N>(PSI, 0) * (decay - 1.0)));
+        m.fixed_view_mut::<3, N>(P, 0)
+            .copy_from(&(p.fixed_view::<3, N>(V, 0) * d));
+        m.fixed_view_mut::<3, N>(V, 0)
+            .copy_from(&(g * p.fixed_view::<5, N>(B, 0)));
+        m.fixed_view_mut::<2, N>(PSI, 0)
+            .copy_from(&(p.fixed_view::<2, N>(PSI, 0) * (decay - 1.0)));
         // E P E^T = M E^T, column blocks as above.
         let mut met = Cov::zeros();
-        met.fixed_view_mut::<N, 3>(0, P).copy_from(&(m.fixed_view::<N, 3>(0, V) * d));
-        met.fixed_view_mut::<N, 3>(0, V).copy_from(&(m.fixed_view::<N, 5>(0, B) * g.transpose()));
-        met.fixed_view_mut::<N, 2>(0, PSI).copy_from(&(m.fixed_view::<N, 2>(0, PSI) * (decay - 1.0)));
+        met.fixed_view_mut::<N, 3>(0, P)
+            .copy_from(&(m.fixed_view::<N, 3>(0, V) * d));
+        met.fixed_view_mut::<N, 3>(0, V)
+            .copy_from(&(m.fixed_view::<N, 5>(0, B) * g.transpose()));
+        met.fixed_view_mut::<N, 2>(0, PSI)
+            .copy_from(&(m.fixed_view::<N, 2>(0, PSI) * (decay - 1.0)));
         let mut next = p + m + m.transpose() + met;
         // Process noise.
         let nm = &self.noise;
@@ -151,7 +169,13 @@ impl ErrorStateFilter {
     /// The 3x5 block of `Phi - I` that maps bias and tilt errors into the
     /// velocity error over `d`.
     #[inline]
-    pub fn transition_block(&self, d: f64, c_b_n: &Matrix3<f64>, c_g_n: &Matrix3<f64>, f_g: &Vector3<f64>) -> SMatrix<f64, 3, 5> {
+    pub fn transition_block(
+        &self,
+        d: f64,
+        c_b_n: &Matrix3<f64>,
+        c_g_n: &Matrix3<f64>,
+        f_g: &Vector3<f64>,
+    ) -> SMatrix<f64, 3, 5> {
         let mut g = SMatrix::<f64, 3, 5>::zeros();
         g.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-c_b_n * d));
         // [f x] columns east and north: (0, fU, -fN) and (-fU, 0, fE).
@@ -181,7 +205,12 @@ impl ErrorStateFilter {
     /// Innovation of a position fix `residual = z - h(x)` with noise `r`
     /// (variances per axis), without changing the state.
     #[inline]
-    pub fn innovation(&self, residual: Vector3<f64>, r: &Vector3<f64>, l_cols: &SMatrix<f64, 3, 2>) -> Option<(Innovation, Matrix3<f64>)> {
+    pub fn innovation(
+        &self,
+        residual: Vector3<f64>,
+        r: &Vector3<f64>,
+        l_cols: &SMatrix<f64, 3, 2>,
+    ) -> Option<(Innovation, Matrix3<f64>)> {
         let s = self.reflector_cov(l_cols) + Matrix3::from_diagonal(r);
         let s_inv = s.try_inverse()?;
         let d2 = (residual.transpose() * s_inv * residual)[(0, 0)];
@@ -194,13 +223,21 @@ impl ErrorStateFilter {
     /// Kalman update with a position fix; returns the error-state
     /// correction for the caller to apply to the navigation state (position
     /// and velocity); bias and tilt are applied here.
-    pub fn update(&mut self, residual: Vector3<f64>, s_inv: &Matrix3<f64>, r: &Vector3<f64>, l_cols: &SMatrix<f64, 3, 2>) -> ErrorVector {
+    pub fn update(
+        &mut self,
+        residual: Vector3<f64>,
+        s_inv: &Matrix3<f64>,
+        r: &Vector3<f64>,
+        l_cols: &SMatrix<f64, 3, 2>,
+    ) -> ErrorVector {
         let p = &self.cov;
-        let hp: SMatrix<f64, 3, N> = p.fixed_view::<3, N>(P, 0) + l_cols * p.fixed_view::<2, N>(PSI, 0);
+        let hp: SMatrix<f64, 3, N> =
+            p.fixed_view::<3, N>(P, 0) + l_cols * p.fixed_view::<2, N>(PSI, 0);
         let k: SMatrix<f64, N, 3> = hp.transpose() * s_inv;
         // Joseph form, with H's sparsity: A = P - K H P; P+ = A - (A H^T - K R) K^T.
         let a = p - k * hp;
-        let aht: SMatrix<f64, N, 3> = a.fixed_view::<N, 3>(0, P) + a.fixed_view::<N, 2>(0, PSI) * l_cols.transpose();
+        let aht: SMatrix<f64, N, 3> =
+            a.fixed_view::<N, 3>(0, P) + a.fixed_view::<N, 2>(0, PSI) * l_cols.transpose();
         let kr = k * Matrix3::from_diagonal(r);
         let mut next = a - (aht - kr) * k.transpose();
         // Keep it exactly symmetric.
@@ -267,7 +304,9 @@ mod tests {
         let mut x = seed;
         let mut a = Cov::zeros();
         for v in a.iter_mut() {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             *v = ((x >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
         }
         a * a.transpose() + Cov::identity() * 0.1
@@ -285,7 +324,8 @@ mod tests {
         let (d, h) = (0.004, 0.005);
         // Dense reference.
         let mut phi = Cov::identity();
-        phi.fixed_view_mut::<3, 3>(P, V).copy_from(&(Matrix3::identity() * d));
+        phi.fixed_view_mut::<3, 3>(P, V)
+            .copy_from(&(Matrix3::identity() * d));
         let g = f.transition_block(d, &c_b_n, &c_g_n, &f_g);
         phi.fixed_view_mut::<3, 5>(V, B).copy_from(&g);
         let decay = (-d / 60.0f64).exp();
@@ -294,7 +334,12 @@ mod tests {
         let mut dense = phi * f.cov * phi.transpose();
         let n = noise();
         for i in 0..3 {
-            dense[(V + i, V + i)] += n.accel_density.powi(2) * d + if i < 2 { (9.81 * n.attitude_white).powi(2) * h * d } else { 0.0 };
+            dense[(V + i, V + i)] += n.accel_density.powi(2) * d
+                + if i < 2 {
+                    (9.81 * n.attitude_white).powi(2) * h * d
+                } else {
+                    0.0
+                };
             dense[(B + i, B + i)] += n.bias_walk.powi(2) * d;
         }
         for i in 0..2 {
@@ -311,7 +356,8 @@ mod tests {
         let c_g_n = Euler::from_deg(-40.0, 0.2, 1.5).c_g_b();
         let l_cols = ErrorStateFilter::lever_tilt_columns(&c_g_n, &Vector3::new(0.2, -0.1, 0.8));
         let mut h = SMatrix::<f64, 3, N>::zeros();
-        h.fixed_view_mut::<3, 3>(0, P).copy_from(&Matrix3::identity());
+        h.fixed_view_mut::<3, 3>(0, P)
+            .copy_from(&Matrix3::identity());
         h.fixed_view_mut::<3, 2>(0, PSI).copy_from(&l_cols);
         let r = Vector3::repeat(0.3);
         let p0 = f.cov;

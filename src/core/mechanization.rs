@@ -27,20 +27,38 @@ pub struct ForcePolynomial {
 impl ForcePolynomial {
     /// A constant force (for the first interval, with no earlier node).
     pub fn constant(f: Vector3<f64>) -> Self {
-        Self { c0: f, c1: Vector3::zeros(), c2: Vector3::zeros() }
+        Self {
+            c0: f,
+            c1: Vector3::zeros(),
+            c2: Vector3::zeros(),
+        }
     }
 
     /// The straight line through `(0, f_k)` and `(h, f_next)`.
     pub fn linear(f_k: Vector3<f64>, f_next: Vector3<f64>, h: f64) -> Self {
-        Self { c0: f_k, c1: (f_next - f_k) / h, c2: Vector3::zeros() }
+        Self {
+            c0: f_k,
+            c1: (f_next - f_k) / h,
+            c2: Vector3::zeros(),
+        }
     }
 
     /// The parabola through `(-h_prev, f_prev)`, `(0, f_k)`, `(h, f_next)`.
-    pub fn quadratic(f_prev: Vector3<f64>, h_prev: f64, f_k: Vector3<f64>, f_next: Vector3<f64>, h: f64) -> Self {
+    pub fn quadratic(
+        f_prev: Vector3<f64>,
+        h_prev: f64,
+        f_k: Vector3<f64>,
+        f_next: Vector3<f64>,
+        h: f64,
+    ) -> Self {
         let slope_next = (f_next - f_k) / h;
         let slope_prev = (f_k - f_prev) / h_prev;
         let c2 = (slope_next - slope_prev) / (h + h_prev);
-        Self { c0: f_k, c1: slope_next - c2 * h, c2 }
+        Self {
+            c0: f_k,
+            c1: slope_next - c2 * h,
+            c2,
+        }
     }
 
     /// The force at `tau`.
@@ -77,7 +95,14 @@ pub struct NavState {
 /// Advances `state` over `[tau0, tau0 + d]` of the interval described by
 /// `force`, by eq. 3.
 #[inline]
-pub fn advance(earth: &Earth, c_g_n: &Matrix3<f64>, state: &mut NavState, force: &ForcePolynomial, tau0: f64, d: f64) {
+pub fn advance(
+    earth: &Earth,
+    c_g_n: &Matrix3<f64>,
+    state: &mut NavState,
+    force: &ForcePolynomial,
+    tau0: f64,
+    d: f64,
+) {
     if d <= 0.0 {
         return;
     }
@@ -111,7 +136,11 @@ mod tests {
 
     #[test]
     fn integrals_are_exact_for_a_quadratic_and_split_additively() {
-        let p = ForcePolynomial { c0: Vector3::new(1.0, 0.0, 0.0), c1: Vector3::new(0.0, 2.0, 0.0), c2: Vector3::new(0.0, 0.0, 3.0) };
+        let p = ForcePolynomial {
+            c0: Vector3::new(1.0, 0.0, 0.0),
+            c1: Vector3::new(0.0, 2.0, 0.0),
+            c2: Vector3::new(0.0, 0.0, 3.0),
+        };
         let (i1, i2) = p.integrals(0.0, 2.0);
         // int_0^2 (1, 2t, 3t^2) = (2, 4, 8); int_0^2 int_0^u = (2, 8/3, 4).
         assert!((i1 - Vector3::new(2.0, 4.0, 8.0)).norm() < 1e-12);
@@ -129,7 +158,10 @@ mod tests {
         let earth = Earth::new(39.1f64.to_radians(), 20.0, None);
         // At rest, the accelerometer measures exactly -kinematic(0) = +g up.
         let f = -earth.kinematic_acceleration(&Vector3::zeros());
-        let mut s = NavState { p_n: Vector3::new(1.0, 2.0, 3.0), v_g: Vector3::zeros() };
+        let mut s = NavState {
+            p_n: Vector3::new(1.0, 2.0, 3.0),
+            v_g: Vector3::zeros(),
+        };
         let force = ForcePolynomial::constant(f);
         for _ in 0..10_000 {
             advance(&earth, &Matrix3::identity(), &mut s, &force, 0.0, 0.005);
@@ -144,13 +176,21 @@ mod tests {
         // northern hemisphere (dvE/dt = 2 w_e sinL vN).
         let lat = 45f64.to_radians();
         let earth = Earth::new(lat, 0.0, Some(9.8));
-        let mut s = NavState { p_n: Vector3::zeros(), v_g: Vector3::new(0.0, 20.0, 0.0) };
+        let mut s = NavState {
+            p_n: Vector3::zeros(),
+            v_g: Vector3::new(0.0, 20.0, 0.0),
+        };
         let up = Vector3::new(0.0, 0.0, 9.8);
         let force = ForcePolynomial::constant(up);
         for _ in 0..2000 {
             advance(&earth, &Matrix3::identity(), &mut s, &force, 0.0, 0.005);
         }
         let expected_de = 2.0 * crate::core::earth::EARTH_RATE * lat.sin() * 20.0 * 10.0;
-        assert!((s.v_g.x - expected_de).abs() < 1e-4 * expected_de, "{} vs {}", s.v_g.x, expected_de);
+        assert!(
+            (s.v_g.x - expected_de).abs() < 1e-4 * expected_de,
+            "{} vs {}",
+            s.v_g.x,
+            expected_de
+        );
     }
 }

@@ -110,7 +110,9 @@ pub fn parse_seconds(text: &str) -> Result<Timestamp, TimeParseError> {
     if int_part.is_empty() && frac_part.is_empty() {
         return Err(TimeParseError::NotDecimal);
     }
-    if !int_part.bytes().all(|b| b.is_ascii_digit()) || !frac_part.bytes().all(|b| b.is_ascii_digit()) {
+    if !int_part.bytes().all(|b| b.is_ascii_digit())
+        || !frac_part.bytes().all(|b| b.is_ascii_digit())
+    {
         return Err(TimeParseError::NotDecimal);
     }
     let mut secs: i64 = 0;
@@ -142,7 +144,10 @@ mod tests {
 
     #[test]
     fn parses_exactly() {
-        assert_eq!(parse_seconds("1765530000.005").unwrap().0, 1_765_530_000_005_000_000);
+        assert_eq!(
+            parse_seconds("1765530000.005").unwrap().0,
+            1_765_530_000_005_000_000
+        );
         assert_eq!(parse_seconds("0.000000001").unwrap().0, 1);
         assert_eq!(parse_seconds("-1.5").unwrap().0, -1_500_000_000);
         assert_eq!(parse_seconds("12").unwrap().0, 12_000_000_000);
@@ -153,7 +158,18 @@ mod tests {
 
     #[test]
     fn rejects_garbage() {
-        for bad in ["", "abc", "1.2.3", "nan", "inf", "1e400", "-", ".", "1,5", "99999999999999999999"] {
+        for bad in [
+            "",
+            "abc",
+            "1.2.3",
+            "nan",
+            "inf",
+            "1e400",
+            "-",
+            ".",
+            "1,5",
+            "99999999999999999999",
+        ] {
             assert!(parse_seconds(bad).is_err(), "{bad}");
         }
     }

@@ -120,23 +120,50 @@ pub struct Scenario {
 
 /// The scenario names `simulate --scenario` accepts, with a description.
 pub const SCENARIOS: [(&str, &str); 5] = [
-    ("agv", "AGV at 1.5 m/s with stops, realistic sensors, occlusions of 0.5 to 8 s (330 s)"),
-    ("demo", "a minute of the agv scenario with three occlusions and one gross tracker outlier"),
-    ("visible", "the agv scenario with the beam visible throughout (60 s)"),
-    ("curves", "noiseless: 10 s at rest, then 40 s of 20 m/s curves with the beam occluded"),
-    ("outliers", "the agv scenario with a 50 mm tracker outlier every 5 s (60 s)"),
+    (
+        "agv",
+        "AGV at 1.5 m/s with stops, realistic sensors, occlusions of 0.5 to 8 s (330 s)",
+    ),
+    (
+        "demo",
+        "a minute of the agv scenario with three occlusions and one gross tracker outlier",
+    ),
+    (
+        "visible",
+        "the agv scenario with the beam visible throughout (60 s)",
+    ),
+    (
+        "curves",
+        "noiseless: 10 s at rest, then 40 s of 20 m/s curves with the beam occluded",
+    ),
+    (
+        "outliers",
+        "the agv scenario with a 50 mm tracker outlier every 5 s (60 s)",
+    ),
 ];
 
 /// The tracker's orientation used by the scenarios: the paper's Table 3
 /// mean (yaw -40.767, pitch 0.155, roll 1.745 deg).
 pub fn paper_alignment() -> Matrix3<f64> {
-    Table2Angles { yaw: (-40.767f64).to_radians(), pitch: 0.155f64.to_radians(), roll: 1.745f64.to_radians() }.c_g_n()
+    Table2Angles {
+        yaw: (-40.767f64).to_radians(),
+        pitch: 0.155f64.to_radians(),
+        roll: 1.745f64.to_radians(),
+    }
+    .c_g_n()
 }
 
 fn agv_trajectory() -> Trajectory {
     Trajectory {
         // A figure of eight, 12 m by 6 m, at up to about 1.6 m/s.
-        path: Lissajous { ax: 6.0, wx: 0.2, phx: 0.0, ay: 3.0, wy: 0.4, phy: 0.0 },
+        path: Lissajous {
+            ax: 6.0,
+            wx: 0.2,
+            phx: 0.0,
+            ay: 3.0,
+            wy: 0.4,
+            phy: 0.0,
+        },
         speed: SpeedProfile {
             initial_rate: 0.0,
             changes: vec![
@@ -149,7 +176,12 @@ fn agv_trajectory() -> Trajectory {
                 (246.0, 2.5, 1.25),
             ],
         },
-        wobble: Wobble { pitch_amp: 0.3f64.to_radians(), pitch_period: 7.0, roll_amp: 0.2f64.to_radians(), roll_period: 11.0 },
+        wobble: Wobble {
+            pitch_amp: 0.3f64.to_radians(),
+            pitch_period: 7.0,
+            roll_amp: 0.2f64.to_radians(),
+            roll_period: 11.0,
+        },
     }
 }
 
@@ -179,35 +211,85 @@ impl Scenario {
                 let occlusions = durations
                     .iter()
                     .enumerate()
-                    .map(|(i, &d)| Occlusion { start_s: 30.0 + 30.0 * i as f64, end_s: 30.0 + 30.0 * i as f64 + d, kind: kinds[i % 2] })
+                    .map(|(i, &d)| Occlusion {
+                        start_s: 30.0 + 30.0 * i as f64,
+                        end_s: 30.0 + 30.0 * i as f64 + d,
+                        kind: kinds[i % 2],
+                    })
                     .collect();
-                Self { duration_s: 330.0, occlusions, ..base }
+                Self {
+                    duration_s: 330.0,
+                    occlusions,
+                    ..base
+                }
             }
             "demo" => Self {
                 occlusions: vec![
-                    Occlusion { start_s: 15.0, end_s: 17.0, kind: OcclusionKind::Lost },
-                    Occlusion { start_s: 30.0, end_s: 35.0, kind: OcclusionKind::Silent },
-                    Occlusion { start_s: 45.0, end_s: 53.0, kind: OcclusionKind::Lost },
+                    Occlusion {
+                        start_s: 15.0,
+                        end_s: 17.0,
+                        kind: OcclusionKind::Lost,
+                    },
+                    Occlusion {
+                        start_s: 30.0,
+                        end_s: 35.0,
+                        kind: OcclusionKind::Silent,
+                    },
+                    Occlusion {
+                        start_s: 45.0,
+                        end_s: 53.0,
+                        kind: OcclusionKind::Lost,
+                    },
                 ],
-                sensors: SensorSpec { outliers: vec![(25.0, Vector3::new(0.05, 0.0, 0.0))], ..SensorSpec::realistic() },
+                sensors: SensorSpec {
+                    outliers: vec![(25.0, Vector3::new(0.05, 0.0, 0.0))],
+                    ..SensorSpec::realistic()
+                },
                 ..base
             },
             "visible" => base,
             "outliers" => {
-                let outliers = (1..12).map(|i| (5.0 * i as f64 + 0.3, Vector3::new(0.03, -0.04, 0.0))).collect();
-                Self { sensors: SensorSpec { outliers, ..SensorSpec::realistic() }, ..base }
+                let outliers = (1..12)
+                    .map(|i| (5.0 * i as f64 + 0.3, Vector3::new(0.03, -0.04, 0.0)))
+                    .collect();
+                Self {
+                    sensors: SensorSpec {
+                        outliers,
+                        ..SensorSpec::realistic()
+                    },
+                    ..base
+                }
             }
             "curves" => Self {
                 duration_s: 50.0,
                 origin_n: Vector3::new(20.0, 10.0, -0.8),
                 trajectory: Trajectory {
                     // Up to about 21 m/s on curves of 100 m to 300 m radius.
-                    path: Lissajous { ax: 300.0, wx: 0.06, phx: 0.0, ay: 100.0, wy: 0.12, phy: 0.0 },
-                    speed: SpeedProfile { initial_rate: 0.0, changes: vec![(10.0, 4.0, 1.0)] },
-                    wobble: Wobble { pitch_amp: 0.5f64.to_radians(), pitch_period: 5.0, roll_amp: 0.4f64.to_radians(), roll_period: 8.0 },
+                    path: Lissajous {
+                        ax: 300.0,
+                        wx: 0.06,
+                        phx: 0.0,
+                        ay: 100.0,
+                        wy: 0.12,
+                        phy: 0.0,
+                    },
+                    speed: SpeedProfile {
+                        initial_rate: 0.0,
+                        changes: vec![(10.0, 4.0, 1.0)],
+                    },
+                    wobble: Wobble {
+                        pitch_amp: 0.5f64.to_radians(),
+                        pitch_period: 5.0,
+                        roll_amp: 0.4f64.to_radians(),
+                        roll_period: 8.0,
+                    },
                 },
                 sensors: SensorSpec::noiseless(),
-                occlusions: vec![Occlusion { start_s: 10.0, end_s: 50.0 + 1.0, kind: OcclusionKind::Lost }],
+                occlusions: vec![Occlusion {
+                    start_s: 10.0,
+                    end_s: 50.0 + 1.0,
+                    kind: OcclusionKind::Lost,
+                }],
                 max_dead_reckoning_s: 60.0,
                 ..base
             },
@@ -221,7 +303,9 @@ impl Scenario {
     }
 
     pub fn is_occluded(&self, t: f64) -> bool {
-        self.occlusions.iter().any(|o| t >= o.start_s && t < o.end_s)
+        self.occlusions
+            .iter()
+            .any(|o| t >= o.start_s && t < o.end_s)
     }
 
     /// Exact truth at time t (seconds from the start).
@@ -232,7 +316,9 @@ impl Scenario {
         // The reflector's velocity needs d/dt C_b^g: a central difference of
         // the analytic attitude is exact to far below a micrometre per second.
         let h = 1e-5;
-        let dc = (self.trajectory.at(t + h).attitude.c_b_g() - self.trajectory.at(t - h).attitude.c_b_g()) / (2.0 * h);
+        let dc = (self.trajectory.at(t + h).attitude.c_b_g()
+            - self.trajectory.at(t - h).attitude.c_b_g())
+            / (2.0 * h);
         let acc_n = self.origin_n + self.c_g_n * k.p_g;
         let reflector_n = acc_n + self.c_g_n * c_b_g * self.lever_arm_b;
         let reflector_v_n = self.c_g_n * (k.v_g + dc * self.lever_arm_b);
@@ -260,22 +346,32 @@ impl Scenario {
         let mut tilt_rng = Rng::stream(self.seed, 5);
         let mut tracker_rng = Rng::stream(self.seed, 6);
         let mut bias_rng = Rng::stream(self.seed, 7);
-        let bias_b = Vector3::new(bias_rng.normal(), bias_rng.normal(), bias_rng.normal()) * (sp.accel_bias_mg * 1e-3 * G0);
+        let bias_b = Vector3::new(bias_rng.normal(), bias_rng.normal(), bias_rng.normal())
+            * (sp.accel_bias_mg * 1e-3 * G0);
 
         let period = 1.0 / sp.ahrs_rate_hz;
         let n = (self.duration_s * sp.ahrs_rate_hz).floor() as usize;
         let accel_sigma = sp.accel_noise_ug_per_rthz * 1e-6 * G0 * sp.ahrs_rate_hz.sqrt();
         let tilt_sigma = sp.tilt_wander_deg.to_radians();
-        let mut tilt = Vector3::new(tilt_rng.normal() * tilt_sigma, tilt_rng.normal() * tilt_sigma, 0.0);
+        let mut tilt = Vector3::new(
+            tilt_rng.normal() * tilt_sigma,
+            tilt_rng.normal() * tilt_sigma,
+            0.0,
+        );
         let mut ahrs = Vec::with_capacity(n);
         let mut truth = Vec::with_capacity(n);
         let mut tilt_errors = Vec::with_capacity(n);
         let mut last_t: Option<f64> = None;
         let mut last_ns = i64::MIN;
         for k in 0..n {
-            let jitter = if sp.ahrs_jitter > 0.0 { jitter_rng.range(-sp.ahrs_jitter, sp.ahrs_jitter) * period } else { 0.0 };
+            let jitter = if sp.ahrs_jitter > 0.0 {
+                jitter_rng.range(-sp.ahrs_jitter, sp.ahrs_jitter) * period
+            } else {
+                0.0
+            };
             let ns = (((k as f64) * period + jitter) * 1e9).round() as i64;
-            let dropped = sp.ahrs_drop_probability > 0.0 && drop_rng.uniform() < sp.ahrs_drop_probability;
+            let dropped =
+                sp.ahrs_drop_probability > 0.0 && drop_rng.uniform() < sp.ahrs_drop_probability;
             if ns <= last_ns || dropped {
                 continue;
             }
@@ -297,8 +393,13 @@ impl Scenario {
             e.pitch += attitude_rng.normal() * sp.tilt_noise_deg.to_radians();
             e.roll += attitude_rng.normal() * sp.tilt_noise_deg.to_radians();
             e.heading += attitude_rng.normal() * sp.heading_noise_deg.to_radians();
-            let noise = Vector3::new(accel_rng.normal(), accel_rng.normal(), accel_rng.normal()) * accel_sigma;
-            ahrs.push(AhrsSample { t: Timestamp(ns), attitude: e, f_b: tr.f_b + bias_b + noise });
+            let noise = Vector3::new(accel_rng.normal(), accel_rng.normal(), accel_rng.normal())
+                * accel_sigma;
+            ahrs.push(AhrsSample {
+                t: Timestamp(ns),
+                attitude: e,
+                f_b: tr.f_b + bias_b + noise,
+            });
             truth.push(tr);
             tilt_errors.push([tilt.x, tilt.y]);
         }
@@ -309,33 +410,63 @@ impl Scenario {
         for k in 0..m {
             let ns = ((k as f64 * tperiod + sp.tracker_phase_s) * 1e9).round() as i64;
             let t = ns as f64 * 1e-9;
-            match self.occlusions.iter().find(|o| t >= o.start_s && t < o.end_s) {
+            match self
+                .occlusions
+                .iter()
+                .find(|o| t >= o.start_s && t < o.end_s)
+            {
                 Some(o) if o.kind == OcclusionKind::Silent => continue,
                 Some(_) => {
-                    tracker.push(TrackerReport { t: Timestamp(ns), position: None });
+                    tracker.push(TrackerReport {
+                        t: Timestamp(ns),
+                        position: None,
+                    });
                     continue;
                 }
                 None => {}
             }
             let tr = self.truth_at(t);
-            let sigma = (sp.tracker_noise_um + sp.tracker_noise_um_per_m * tr.reflector_n.norm()) * 1e-6;
-            let mut z = tr.reflector_n + Vector3::new(tracker_rng.normal(), tracker_rng.normal(), tracker_rng.normal()) * sigma;
+            let sigma =
+                (sp.tracker_noise_um + sp.tracker_noise_um_per_m * tr.reflector_n.norm()) * 1e-6;
+            let mut z = tr.reflector_n
+                + Vector3::new(
+                    tracker_rng.normal(),
+                    tracker_rng.normal(),
+                    tracker_rng.normal(),
+                ) * sigma;
             for (to, off) in &sp.outliers {
                 if (t - to).abs() < 0.5 * tperiod {
                     z += off;
                 }
             }
-            tracker.push(TrackerReport { t: Timestamp(ns), position: Some(z) });
+            tracker.push(TrackerReport {
+                t: Timestamp(ns),
+                position: Some(z),
+            });
         }
-        Simulation { ahrs, tracker, truth, tilt_errors, bias_b }
+        Simulation {
+            ahrs,
+            tracker,
+            truth,
+            tilt_errors,
+            bias_b,
+        }
     }
 
     /// The replay config matching this scenario (INTERFACES.md section 3).
     pub fn config_toml(&self) -> String {
         let sp = &self.sensors;
         let mut s = String::new();
-        let _ = writeln!(s, "# trackfuse replay config written by `trackfuse simulate --scenario {}`", self.name);
-        let _ = writeln!(s, "[site]\nlatitude_deg = {:?}\nheight_m = {:?}\n", self.latitude_deg, self.height_m);
+        let _ = writeln!(
+            s,
+            "# trackfuse replay config written by `trackfuse simulate --scenario {}`",
+            self.name
+        );
+        let _ = writeln!(
+            s,
+            "[site]\nlatitude_deg = {:?}\nheight_m = {:?}\n",
+            self.latitude_deg, self.height_m
+        );
         let r = &self.c_g_n;
         let _ = writeln!(
             s,
@@ -351,13 +482,29 @@ impl Scenario {
             r[(2, 2)]
         );
         let l = &self.lever_arm_b;
-        let _ = writeln!(s, "[fusion]\nmax_dead_reckoning_s = {:?}\nlever_arm_m = [{:?}, {:?}, {:?}]", self.max_dead_reckoning_s, l.x, l.y, l.z);
+        let _ = writeln!(
+            s,
+            "[fusion]\nmax_dead_reckoning_s = {:?}\nlever_arm_m = [{:?}, {:?}, {:?}]",
+            self.max_dead_reckoning_s, l.x, l.y, l.z
+        );
         // The filter's noise model, matched to the simulated sensors (with
         // floors: a noiseless simulation still needs a well-posed filter).
         let _ = writeln!(s, "tracker_noise_um = {:?}", sp.tracker_noise_um.max(1.0));
-        let _ = writeln!(s, "tracker_noise_um_per_m = {:?}", sp.tracker_noise_um_per_m);
-        let _ = writeln!(s, "accel_noise_ug_per_rthz = {:?}", sp.accel_noise_ug_per_rthz.max(1.0));
-        let _ = writeln!(s, "attitude_noise_deg = {:?}", sp.tilt_noise_deg.max(sp.heading_noise_deg).max(1e-4));
+        let _ = writeln!(
+            s,
+            "tracker_noise_um_per_m = {:?}",
+            sp.tracker_noise_um_per_m
+        );
+        let _ = writeln!(
+            s,
+            "accel_noise_ug_per_rthz = {:?}",
+            sp.accel_noise_ug_per_rthz.max(1.0)
+        );
+        let _ = writeln!(
+            s,
+            "attitude_noise_deg = {:?}",
+            sp.tilt_noise_deg.max(sp.heading_noise_deg).max(1e-4)
+        );
         let _ = writeln!(s, "tilt_wander_deg = {:?}", sp.tilt_wander_deg.max(1e-4));
         let _ = writeln!(s, "tilt_wander_time_s = {:?}\n", sp.tilt_wander_time_s);
         let _ = writeln!(s, "[tracker]\ntimeout_ms = {:?}", self.tracker_timeout_ms);

@@ -41,7 +41,11 @@ impl Lissajous {
         [
             Vector3::new(self.ax * sx, self.ay * sy, 0.0),
             Vector3::new(self.ax * self.wx * cx, self.ay * self.wy * cy, 0.0),
-            Vector3::new(-self.ax * self.wx * self.wx * sx, -self.ay * self.wy * self.wy * sy, 0.0),
+            Vector3::new(
+                -self.ax * self.wx * self.wx * sx,
+                -self.ay * self.wy * self.wy * sy,
+                0.0,
+            ),
         ]
     }
 }
@@ -71,7 +75,11 @@ impl SpeedProfile {
             if u < 1.0 {
                 let dr = new_rate - rate;
                 let (q, dq, big_q) = smootherstep(u);
-                return (s + rate * (t - t0) + dr * dur * big_q, rate + dr * q, dr * dq / dur);
+                return (
+                    s + rate * (t - t0) + dr * dur * big_q,
+                    rate + dr * q,
+                    dr * dq / dur,
+                );
             }
             s += rate * dur + (new_rate - rate) * dur * 0.5;
             rate = new_rate;
@@ -121,7 +129,12 @@ impl Trajectory {
         let w = &self.wobble;
         let pitch = w.pitch_amp * (std::f64::consts::TAU * t / w.pitch_period).sin();
         let roll = w.roll_amp * (std::f64::consts::TAU * t / w.roll_period).sin();
-        Kinematics { p_g: p, v_g: v, a_g: a, attitude: Euler::new(heading, pitch, roll) }
+        Kinematics {
+            p_g: p,
+            v_g: v,
+            a_g: a,
+            attitude: Euler::new(heading, pitch, roll),
+        }
     }
 }
 
@@ -131,9 +144,24 @@ mod tests {
 
     fn traj() -> Trajectory {
         Trajectory {
-            path: Lissajous { ax: 6.0, wx: 0.2, phx: 0.0, ay: 3.0, wy: 0.4, phy: 0.5 },
-            speed: SpeedProfile { initial_rate: 0.0, changes: vec![(2.0, 3.0, 1.0), (20.0, 2.0, 0.0), (25.0, 4.0, 1.5)] },
-            wobble: Wobble { pitch_amp: 0.01, pitch_period: 7.0, roll_amp: 0.005, roll_period: 11.0 },
+            path: Lissajous {
+                ax: 6.0,
+                wx: 0.2,
+                phx: 0.0,
+                ay: 3.0,
+                wy: 0.4,
+                phy: 0.5,
+            },
+            speed: SpeedProfile {
+                initial_rate: 0.0,
+                changes: vec![(2.0, 3.0, 1.0), (20.0, 2.0, 0.0), (25.0, 4.0, 1.5)],
+            },
+            wobble: Wobble {
+                pitch_amp: 0.01,
+                pitch_period: 7.0,
+                roll_amp: 0.005,
+                roll_period: 11.0,
+            },
         }
     }
 
@@ -147,8 +175,18 @@ mod tests {
             let km = tr.at(t - h);
             let v_fd = (kp.p_g - km.p_g) / (2.0 * h);
             let a_fd = (kp.v_g - km.v_g) / (2.0 * h);
-            assert!((v_fd - k.v_g).norm() < 1e-6, "t={t}: v {} vs {}", k.v_g, v_fd);
-            assert!((a_fd - k.a_g).norm() < 1e-6, "t={t}: a {} vs {}", k.a_g, a_fd);
+            assert!(
+                (v_fd - k.v_g).norm() < 1e-6,
+                "t={t}: v {} vs {}",
+                k.v_g,
+                v_fd
+            );
+            assert!(
+                (a_fd - k.a_g).norm() < 1e-6,
+                "t={t}: a {} vs {}",
+                k.a_g,
+                a_fd
+            );
         }
     }
 

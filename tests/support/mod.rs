@@ -12,18 +12,27 @@ use trackfuse::sim::scenario::{Scenario, Simulation};
 /// The engine config of a scenario, through the same TOML a user replays
 /// with (`Scenario::config_toml`), so the tests also check that file.
 pub fn engine_config(s: &Scenario) -> EngineConfig {
-    let dir = std::env::temp_dir().join(format!("trackfuse-test-{}-{}-{}", std::process::id(), s.name, s.seed));
+    let dir = std::env::temp_dir().join(format!(
+        "trackfuse-test-{}-{}-{}",
+        std::process::id(),
+        s.name,
+        s.seed
+    ));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("config.toml");
     std::fs::write(&path, s.config_toml()).unwrap();
-    let cfg = trackfuse::config::load(&path).unwrap_or_else(|e| panic!("scenario config does not load: {e:?}"));
+    let cfg = trackfuse::config::load(&path)
+        .unwrap_or_else(|e| panic!("scenario config does not load: {e:?}"));
     let _ = std::fs::remove_dir_all(&dir);
     cfg.engine_config()
 }
 
 /// Runs the engine over a simulation; returns the state at every AHRS
 /// sample and the reflector covariance there.
-pub fn run_engine(cfg: EngineConfig, sim: &Simulation) -> (Vec<FusedState>, Vec<Option<Matrix3<f64>>>, Engine) {
+pub fn run_engine(
+    cfg: EngineConfig,
+    sim: &Simulation,
+) -> (Vec<FusedState>, Vec<Option<Matrix3<f64>>>, Engine) {
     let mut engine = Engine::new(cfg);
     let mut states = Vec::with_capacity(sim.ahrs.len());
     let mut covs = Vec::with_capacity(sim.ahrs.len());
@@ -44,10 +53,15 @@ pub fn run_engine(cfg: EngineConfig, sim: &Simulation) -> (Vec<FusedState>, Vec<
 pub fn run_merged(cfg: EngineConfig, sim: &Simulation) -> (Vec<FusedState>, Engine) {
     let mut engine = Engine::new(cfg);
     let mut out = Vec::with_capacity(sim.ahrs.len());
-    fuse_streams::<()>(&mut engine, sim.ahrs.iter().map(|a| Ok(*a)), sim.tracker.iter().map(|r| Ok(*r)), |st| {
-        out.push(*st);
-        Ok(())
-    })
+    fuse_streams::<()>(
+        &mut engine,
+        sim.ahrs.iter().map(|a| Ok(*a)),
+        sim.tracker.iter().map(|r| Ok(*r)),
+        |st| {
+            out.push(*st);
+            Ok(())
+        },
+    )
     .unwrap();
     (out, engine)
 }
@@ -55,7 +69,15 @@ pub fn run_merged(cfg: EngineConfig, sim: &Simulation) -> (Vec<FusedState>, Engi
 /// Dead reckoning over AHRS samples `i0..=i1` from a given accelerometer
 /// centre position (n) and velocity (g), removing a given bias; returns the
 /// reflector position at `i1`. Uses the measured attitude as it is.
-pub fn dead_reckon(s: &Scenario, sim: &Simulation, i0: usize, i1: usize, p_acc: Vector3<f64>, v_g: Vector3<f64>, bias: Vector3<f64>) -> Vector3<f64> {
+pub fn dead_reckon(
+    s: &Scenario,
+    sim: &Simulation,
+    i0: usize,
+    i1: usize,
+    p_acc: Vector3<f64>,
+    v_g: Vector3<f64>,
+    bias: Vector3<f64>,
+) -> Vector3<f64> {
     let earth = s.earth();
     let f_g = |i: usize| {
         let c = sim.ahrs[i].attitude.c_b_g();
@@ -77,13 +99,21 @@ pub fn dead_reckon(s: &Scenario, sim: &Simulation, i0: usize, i1: usize, p_acc: 
 
 /// Index of the last AHRS sample before time `t_s`.
 pub fn last_before(sim: &Simulation, t_s: f64) -> usize {
-    sim.truth.iter().position(|t| t.t_s >= t_s).unwrap_or(sim.truth.len()) - 1
+    sim.truth
+        .iter()
+        .position(|t| t.t_s >= t_s)
+        .unwrap_or(sim.truth.len())
+        - 1
 }
 
 pub fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 pub fn percentile(mut v: Vec<f64>, p: f64) -> f64 {

@@ -1,0 +1,135 @@
+//! `trackfuse replay --config FILE --ahrs A.csv --tracker T.csv --output OUT.csv`.
+
+use crate::core::engine::Mode;
+use crate::core::time::Timestamp;
+use crate::error::CliError;
+use crate::files::{AhrsReader, OutputWriter, TrackerReader, TruthReader, TruthRow};
+use crate::plot::{PlotDecimator, PlotPoint, write_replay_plot};
+use crate::replay::{engine_and_summary, replay};
+use anyhow::Context;
+use std::fs::File;
+use std::io::{BufReader, BufWriter};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// The config (reads [site], [alignment], [fusion] and [tracker].timeout_ms).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// AHRS samples (A.csv).
+    #[arg(long)]
+    pub ahrs: PathBuf,
+    /// Tracker reports (T.csv).
+    #[arg(long)]
+    pub tracker: PathBuf,
+    /// Fused output (OUT.csv), one row per AHRS sample.
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Draw the track, sigma and (with --truth) the error into an SVG file.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// A truth file (as `trackfuse simulate` writes) to compare against.
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
+    /// Print no summary.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+fn open(path: &Path) -> Result<BufReader<File>, CliError> {
+    let f = File::open(path)
+        .map_err(|e| CliError::Usage(format!("{}: cannot open: {e}", path.display())))?;
+    Ok(BufReader::with_capacity(1 << 16, f))
+}
+
+/// Truth rows in memory, looked up by time with linear interpolation.
+struct TruthTrack {
+    rows: Vec<TruthRow>,
+    cursor: usize,
+}
+
+impl TruthTrack {
+    fn horizontal_error(&mut self, t: Timestamp, x: f64, y: f64) -> Option<f64> {
+        let rows = &self.rows;
+        while self.cursor + 1 < rows.len() && rows[self.cursor + 1].t <= t {
+            self.cursor += 1;
+        }
+        let a = rows.get(self.cursor)?;
+        if a.t > t {
+            return None;
+        }
+        let p = if a.t == t {
+            a.position
+        } else {
+            let b = rows.get(self.cursor + 1)?;
+            let w = t.secs_since(a.t) / b.t.secs_since(a.t);
+            a.position + (b.position - a.position) * w
+        };
+        Some((x - p.x).hypot(y - p.y))
+    }
+}
+
+pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
+    let started = std::time::Instant::now();
+    let config = crate::config::load(&args.config).map_err(CliError::Input)?;
+    let mut truth = match &args.truth {
+        None => None,
+        Some(path) => {
+            let mut rows = Vec::new();
+            let mut reader = TruthReader::new(open(path)?, path);
+            while let Some(row) = reader.next_row() {
+                rows.push(row?);
+            }
+            Some(TruthTrack { rows, cursor: 0 })
+        }
+    };
+    let mut ahrs = AhrsReader::new(open(&args.ahrs)?, &args.ahrs);
+    let mut tracker = TrackerReader::new(open(&args.tracker)?, &args.tracker, None);
+    let out_file = File::create(&args.output)
+        .with_context(|| format!("cannot create {}", args.output.display()))?;
+    let mut out = OutputWriter::new(BufWriter::with_capacity(1 << 16, out_file))
+        .with_context(|| format!("cannot write {}", args.output.display()))?;
+    let (mut engine, mut summary) = engine_and_summary(config.engine_config(), truth.is_some());
+    let expected = truth.as_ref().map_or(100_000, |t| t.rows.len());
+    let mut plot = args
+        .plot
+        .as_ref()
+        .map(|_| PlotDecimator::new(expected, 20_000));
+
+    replay(&mut engine, &mut ahrs, &mut tracker, &mut out, |state| {
+        let error_h = match state.mode {
+            Mode::Invalid => None,
+            _ => truth
+                .as_mut()
+                .and_then(|t| t.horizontal_error(state.t, state.position.x, state.position.y)),
+        };
+        summary.observe(state, error_h);
+        if let Some(p) = plot.as_mut() {
+            p.push(PlotPoint {
+                t_s: state.t.as_secs_f64(),
+                mode: state.mode,
+                x: state.position.x,
+                y: state.position.y,
+                sigma_h: state.sigma_horizontal(),
+                error_h,
+            });
+        }
+    })?;
+    out.finish()
+        .with_context(|| format!("cannot write {}", args.output.display()))?;
+    summary.engine = engine.stats();
+    if let (Some(path), Some(p)) = (&args.plot, plot) {
+        let title = format!("trackfuse replay of {}", args.ahrs.display());
+        write_replay_plot(path, &title, &p.points)
+            .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()))?;
+    }
+    if !args.quiet {
+        print!("{summary}");
+        println!(
+            "wrote {} in {:.2} s",
+            args.output.display(),
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}

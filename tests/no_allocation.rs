@@ -1,0 +1,64 @@
+#![allow(unsafe_code)] // the counting allocator must implement GlobalAlloc
+//! The per-sample path allocates nothing: a counting global allocator
+//! watches the engine (and the CSV writer) over thousands of samples.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+mod support;
+
+use trackfuse::core::engine::Engine;
+use trackfuse::sim::scenario::Scenario;
+
+#[test]
+fn the_fusion_step_allocates_nothing() {
+    // One test in this binary, so no other thread allocates meanwhile.
+    let s = Scenario::by_name("demo", 1).unwrap();
+    let sim = s.run();
+    let mut engine = Engine::new(support::engine_config(&s));
+    let mut ti = 0;
+    let feed = |engine: &mut Engine, range: std::ops::Range<usize>, ti: &mut usize| {
+        let mut modes = [0u64; 3];
+        for a in &sim.ahrs[range] {
+            while *ti < sim.tracker.len() && sim.tracker[*ti].t <= a.t {
+                let _ = engine.on_tracker(sim.tracker[*ti]);
+                *ti += 1;
+            }
+            let st = engine.on_ahrs(*a).unwrap();
+            modes[st.mode.code() as usize] += 1;
+        }
+        modes
+    };
+    feed(&mut engine, 0..1000, &mut ti);
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    // The rest of the minute: tracker mode, three occlusions, an outlier.
+    let modes = feed(&mut engine, 1000..sim.ahrs.len(), &mut ti);
+    let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    println!(
+        "{} samples (modes invalid/tracker/dead reckoning {modes:?}): {allocations} allocations",
+        sim.ahrs.len() - 1000
+    );
+    assert!(modes[1] > 0 && modes[2] > 0);
+    assert_eq!(allocations, 0);
+}
