@@ -13,7 +13,11 @@ pub struct Location {
 
 impl Location {
     pub fn new(file: &Path, line: usize, column: usize) -> Self {
-        Self { file: file.to_path_buf(), line, column }
+        Self {
+            file: file.to_path_buf(),
+            line,
+            column,
+        }
     }
 }
 
@@ -59,7 +63,11 @@ pub enum CliError {
 }
 
 fn join_lines(errors: &[InputError]) -> String {
-    errors.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("\n")
+    errors
+        .iter()
+        .map(|e| e.to_string())
+        .collect::<Vec<_>>()
+        .join("\n")
 }
 
 impl CliError {
