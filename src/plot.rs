@@ -50,6 +50,22 @@ impl PlotDecimator {
     }
 }
 
+/// An axis label for a length in metres: "10 um", "2.5 mm", "1 m".
+fn length_label(v: f64) -> String {
+    let (x, unit) = if v >= 1.0 {
+        (v, "m")
+    } else if v >= 1e-3 {
+        (v * 1e3, "mm")
+    } else if v >= 1e-6 {
+        (v * 1e6, "um")
+    } else {
+        (v * 1e9, "nm")
+    };
+    let s = format!("{x:.2}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    format!("{s} {unit}")
+}
+
 fn mode_colour(m: Mode) -> RGBColor {
     match m {
         Mode::Tracker => RGBColor(0x1b, 0x9e, 0x77),
@@ -175,7 +191,8 @@ fn draw_time_series<'a>(
     chart
         .configure_mesh()
         .x_desc("time since start [s]")
-        .y_desc("metres (log)")
+        .y_desc("horizontal, log scale")
+        .y_label_formatter(&|v| length_label(*v))
         .draw()?;
     // Occlusions shaded: spans where the mode is dead reckoning.
     let mut start = None;
@@ -199,6 +216,16 @@ fn draw_time_series<'a>(
             .iter()
             .map(|&(a, b)| Rectangle::new([(a, lo), (b, hi)], shade.filled())),
     )?;
+    if has_truth {
+        let err: Vec<(f64, f64)> = points
+            .iter()
+            .filter_map(|p| p.error_h.filter(|&e| finite(e)).map(|e| (p.t_s - t0, e)))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(err, RED.mix(0.6).stroke_width(1)))?
+            .label("|error| against truth")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(3)));
+    }
     let sigma: Vec<(f64, f64)> = points
         .iter()
         .filter(|p| finite(p.sigma_h))
@@ -206,18 +233,8 @@ fn draw_time_series<'a>(
         .collect();
     chart
         .draw_series(LineSeries::new(sigma, BLUE.stroke_width(2)))?
-        .label("sigma_m (1 sigma, horizontal)")
+        .label("sigma_m claimed (1 sigma)")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE.stroke_width(3)));
-    if has_truth {
-        let err: Vec<(f64, f64)> = points
-            .iter()
-            .filter_map(|p| p.error_h.filter(|&e| finite(e)).map(|e| (p.t_s - t0, e)))
-            .collect();
-        chart
-            .draw_series(LineSeries::new(err, RED.stroke_width(1)))?
-            .label("|error| against truth (horizontal)")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(3)));
-    }
     chart
         .configure_series_labels()
         .position(SeriesLabelPosition::UpperLeft)
@@ -225,4 +242,66 @@ fn draw_time_series<'a>(
         .border_style(BLACK)
         .draw()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn length_labels() {
+        assert_eq!(length_label(1e-5), "10 um");
+        assert_eq!(length_label(0.0025), "2.5 mm");
+        assert_eq!(length_label(1.0), "1 m");
+        assert_eq!(length_label(3e-7), "300 nm");
+    }
+
+    #[test]
+    fn decimator_keeps_every_mode_change() {
+        let mut d = PlotDecimator::new(1000, 10);
+        for i in 0..1000 {
+            let mode = if (500..503).contains(&i) {
+                Mode::DeadReckoning
+            } else {
+                Mode::Tracker
+            };
+            d.push(PlotPoint {
+                t_s: i as f64,
+                mode,
+                x: 0.0,
+                y: 0.0,
+                sigma_h: 1.0,
+                error_h: None,
+            });
+        }
+        assert!(d.points.iter().any(|p| p.t_s == 500.0) && d.points.iter().any(|p| p.t_s == 503.0));
+        assert!(d.points.len() < 20);
+    }
+
+    #[test]
+    fn writes_an_svg() {
+        let dir = std::env::temp_dir().join(format!("trackfuse-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("p.svg");
+        let pts: Vec<PlotPoint> = (0..100)
+            .map(|i| PlotPoint {
+                t_s: i as f64 * 0.1,
+                mode: if i > 50 {
+                    Mode::DeadReckoning
+                } else {
+                    Mode::Tracker
+                },
+                x: (i as f64 * 0.1).cos(),
+                y: (i as f64 * 0.1).sin(),
+                sigma_h: 1e-4 * (1.0 + i as f64),
+                error_h: Some(5e-5),
+            })
+            .collect();
+        write_replay_plot(&path, "test", &pts).unwrap();
+        let svg = std::fs::read_to_string(&path).unwrap();
+        assert!(
+            svg.starts_with("<svg") && svg.contains("dead_reckoning") && svg.contains("sigma_m")
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

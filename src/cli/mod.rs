@@ -41,7 +41,11 @@ pub fn main() -> i32 {
     match run(cli.command) {
         Ok(()) => 0,
         Err(e) => {
-            eprintln!("trackfuse: {e}");
+            match &e {
+                // Each line already starts with FILE:LINE:COL, as compilers do.
+                CliError::Input(_) => eprintln!("{e}"),
+                _ => eprintln!("trackfuse: {e:#}"),
+            }
             e.exit_code()
         }
     }

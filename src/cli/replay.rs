@@ -119,7 +119,11 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
         .with_context(|| format!("cannot write {}", args.output.display()))?;
     summary.engine = engine.stats();
     if let (Some(path), Some(p)) = (&args.plot, plot) {
-        let title = format!("trackfuse replay of {}", args.ahrs.display());
+        let name = args.ahrs.parent().and_then(|d| d.file_name()).map_or_else(
+            || args.ahrs.display().to_string(),
+            |d| d.to_string_lossy().into_owned(),
+        );
+        let title = format!("trackfuse replay: {name}");
         write_replay_plot(path, &title, &p.points)
             .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()))?;
     }
