@@ -94,6 +94,15 @@ fn beam_visible_rms_within_twice_the_tracker_noise() {
         engine.stats()
     );
     assert!(fused_rms <= 2.0 * tracker_rms);
+    // The velocity (what dead reckoning starts from) is estimated, not
+    // differenced: millimetres per second at most.
+    let v_rms = rms(out
+        .iter()
+        .zip(&sim.truth)
+        .filter(|(_, t)| t.t_s > 1.0)
+        .map(|(o, t)| (o.velocity - t.reflector_v_n).norm()));
+    println!("beam visible: velocity RMS {:.2} mm/s", v_rms * 1e3);
+    assert!(v_rms < 5e-3, "velocity RMS {v_rms}");
     assert_eq!(engine.stats().fixes_rejected, 0, "no good fix is rejected");
 }
 

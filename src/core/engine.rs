@@ -27,6 +27,10 @@ pub const REJECT_RESET_MIN_FIXES: u32 = 3;
 pub const MAX_SPECIFIC_FORCE: f64 = 500.0;
 /// Fixes farther than this from n's origin (the tracker), m, are refused.
 pub const MAX_FIX_RANGE_M: f64 = 10_000.0;
+/// Time constant of the low-pass on the lever arm's rate of change, s: the
+/// rate is a difference of two attitudes 5 ms apart, and their sample noise
+/// would otherwise dominate the reflector velocity.
+pub const LEVER_RATE_TIME_S: f64 = 0.02;
 /// Capacity of the queue of reports waiting for the next AHRS sample.
 pub const PENDING_CAPACITY: usize = 64;
 
@@ -235,14 +239,18 @@ struct Solution {
 }
 
 impl Solution {
+    /// Finite, and within 10,000 km / 10,000 km/s: anything else is a
+    /// numerical accident, never a position.
+    fn nav_is_sane(&self) -> bool {
+        self.nav
+            .p_n
+            .iter()
+            .chain(self.nav.v_g.iter())
+            .all(|x| x.is_finite() && x.abs() < 1e7)
+    }
+
     fn is_healthy(&self) -> bool {
-        self.filter.is_healthy()
-            && self
-                .nav
-                .p_n
-                .iter()
-                .chain(self.nav.v_g.iter())
-                .all(|x| x.is_finite() && x.abs() < 1e7)
+        self.filter.is_healthy() && self.nav_is_sane()
     }
 }
 
@@ -280,6 +288,8 @@ pub struct Engine {
     reject_streak: Option<(Timestamp, u32)>,
     needs_reinit: bool,
     jump: Option<f64>,
+    /// Low-passed d/dt of the lever arm in g, m/s.
+    lever_rate_g: Vector3<f64>,
     stats: EngineStats,
 }
 
@@ -297,6 +307,7 @@ impl Engine {
             reject_streak: None,
             needs_reinit: false,
             jump: None,
+            lever_rate_g: Vector3::zeros(),
             stats: EngineStats::default(),
         }
     }
@@ -385,6 +396,16 @@ impl Engine {
             f_b: sample.f_b,
         };
         self.jump = None;
+        if let Some(cur) = self.cur {
+            let h = node.t.secs_since(cur.t);
+            let raw = (node.c_b_g - cur.c_b_g) * self.cfg.lever_arm_b / h;
+            let alpha = if h > AHRS_GAP_S {
+                1.0
+            } else {
+                h / (LEVER_RATE_TIME_S + h)
+            };
+            self.lever_rate_g += (raw - self.lever_rate_g) * alpha;
+        }
         match self.cur {
             None => self.first_sample(node),
             Some(cur) => self.interval(cur, node),
@@ -462,29 +483,25 @@ impl Engine {
         self.needs_reinit = false;
     }
 
-    fn corrected_force(
-        &self,
-        filter: Option<&ErrorStateFilter>,
-        n: &Node,
-    ) -> (Matrix3<f64>, Vector3<f64>) {
+    /// Specific force in g at a node, corrected for the estimated bias and
+    /// tilt: `(I - [psi x]) C_meas (f - bias)`.
+    fn corrected_force(filter: Option<&ErrorStateFilter>, n: &Node) -> Vector3<f64> {
         match filter {
-            Some(f) => {
-                let c = f.corrected(&n.c_b_g);
-                (c, c * (n.f_b - f.bias))
-            }
-            None => (n.c_b_g, n.c_b_g * n.f_b),
+            Some(f) => f.correct_vector(&(n.c_b_g * (n.f_b - f.bias))),
+            None => n.c_b_g * n.f_b,
         }
     }
 
     fn build_interval(&self, cur: &Node, next: &Node) -> Interval {
         let filter = self.solution.as_ref().map(|s| &s.filter);
         let h = next.t.secs_since(cur.t);
-        let (_, f_k) = self.corrected_force(filter, cur);
-        let (c_next, f_next) = self.corrected_force(filter, next);
+        let f_k = Self::corrected_force(filter, cur);
+        let f_next = Self::corrected_force(filter, next);
+        let c_next = filter.map_or(next.c_b_g, |f| f.corrected(&next.c_b_g));
         let gap = h > AHRS_GAP_S;
         let force = match (self.prev, gap) {
             (Some(prev), false) => {
-                let (_, f_prev) = self.corrected_force(filter, &prev);
+                let f_prev = Self::corrected_force(filter, &prev);
                 let h_prev = cur.t.secs_since(prev.t);
                 if h_prev > AHRS_GAP_S {
                     ForcePolynomial::linear(f_k, f_next, h)
@@ -553,7 +570,9 @@ impl Engine {
             }
         }
         self.advance_to(next.t, &iv);
-        if self.solution.as_ref().is_some_and(|s| !s.is_healthy()) {
+        // The covariance can only turn non-finite in an update (apply_fix
+        // checks it there); the navigation state is checked every sample.
+        if self.solution.as_ref().is_some_and(|s| !s.nav_is_sane()) {
             // A numerical accident must never reach the output: forget the
             // solution; the next fix starts over.
             self.solution = None;
@@ -628,16 +647,13 @@ impl Engine {
             s.filter.reset_position(r);
             s.nav.p_n = z - c_g_n * lever_g;
         }
-        if !s.filter.is_healthy() {
-            // Never let a numerical accident poison the output: start over
-            // from this fix.
-            let noise = s.filter.noise;
-            s.filter = ErrorStateFilter::new(noise, r);
-            s.nav = NavState {
-                p_n: z - c_g_n * lever_g,
-                v_g: Vector3::zeros(),
-            };
+        if !s.is_healthy() {
+            // Never let a numerical accident poison the output: forget the
+            // solution; the next fix starts over.
+            self.solution = None;
+            self.last_fix = None;
             self.stats.resets += 1;
+            return true;
         }
         // The tilt estimate moved: the lever arm in g moves with it.
         let lever_g = s.filter.correct_vector(&lever_meas);
@@ -685,15 +701,8 @@ impl Engine {
         let cols = ErrorStateFilter::lever_tilt_columns(&self.cfg.c_g_n, &lever_g);
         let reflector = s.nav.p_n + self.cfg.c_g_n * lever_g;
         let mut velocity = self.cfg.c_g_n * s.nav.v_g;
-        if let Some(prev) = self.prev {
-            // Lever-arm velocity from the attitude change over the interval
-            // (`prev` is the sample before `node` once on_ahrs has shifted).
-            let h = node.t.secs_since(prev.t);
-            if h > 0.0 {
-                let lever_prev = s.filter.corrected(&prev.c_b_g) * self.cfg.lever_arm_b;
-                velocity += self.cfg.c_g_n * (lever_g - lever_prev) / h;
-            }
-        }
+        // The reflector moves relative to the accelerometer as the body turns.
+        velocity += self.cfg.c_g_n * self.lever_rate_g;
         let var = s.filter.reflector_cov(&cols).diagonal();
         let fresh = !self.lost_since_fix && age <= self.cfg.tracker_timeout_ns;
         let (mode, position, var) = if fresh {

@@ -129,27 +129,15 @@ impl ErrorStateFilter {
         if d <= 0.0 {
             return;
         }
-        let decay = (-d / self.noise.tilt_time).exp();
+        let decay = decay_factor(d / self.noise.tilt_time);
         let g = self.transition_block(d, c_b_n, c_g_n, f_g);
-        let p = &self.cov;
-        // M = E P, E = Phi - I (rows 0..3: d on the velocity rows; rows 3..6:
-        // G on the bias and tilt rows; rows 9..11: (decay - 1) on the tilt).
-        let mut m = Cov::zeros();
-        m.fixed_view_mut::<3, N>(P, 0)
-            .copy_from(&(p.fixed_view::<3, N>(V, 0) * d));
-        m.fixed_view_mut::<3, N>(V, 0)
-            .copy_from(&(g * p.fixed_view::<5, N>(B, 0)));
-        m.fixed_view_mut::<2, N>(PSI, 0)
-            .copy_from(&(p.fixed_view::<2, N>(PSI, 0) * (decay - 1.0)));
-        // E P E^T = M E^T, column blocks as above.
-        let mut met = Cov::zeros();
-        met.fixed_view_mut::<N, 3>(0, P)
-            .copy_from(&(m.fixed_view::<N, 3>(0, V) * d));
-        met.fixed_view_mut::<N, 3>(0, V)
-            .copy_from(&(m.fixed_view::<N, 5>(0, B) * g.transpose()));
-        met.fixed_view_mut::<N, 2>(0, PSI)
-            .copy_from(&(m.fixed_view::<N, 2>(0, PSI) * (decay - 1.0)));
-        let mut next = p + m + m.transpose() + met;
+        // P <- Phi P Phi^T. Phi P applies Phi to every column of P (P is
+        // column-major, so each column is contiguous); Phi (Phi P)^T then
+        // gives (Phi P Phi^T)^T, which is the same symmetric matrix.
+        apply_transition_to_columns(&mut self.cov, d, &g, decay);
+        self.cov.transpose_mut();
+        apply_transition_to_columns(&mut self.cov, d, &g, decay);
+        let next = &mut self.cov;
         // Process noise.
         let nm = &self.noise;
         let qv = nm.accel_density.powi(2) * d;
@@ -162,7 +150,6 @@ impl ErrorStateFilter {
         let qpsi = nm.tilt_sigma.powi(2) * (1.0 - decay * decay);
         next[(PSI, PSI)] += qpsi;
         next[(PSI + 1, PSI + 1)] += qpsi;
-        self.cov = next;
         self.tilt *= decay;
     }
 
@@ -198,8 +185,12 @@ impl ErrorStateFilter {
     /// Covariance of the reflector position `p + C_b^n l` in n: `H P H^T`.
     #[inline]
     pub fn reflector_cov(&self, l_cols: &SMatrix<f64, 3, 2>) -> Matrix3<f64> {
-        let hp = self.cov.fixed_view::<3, N>(P, 0) + l_cols * self.cov.fixed_view::<2, N>(PSI, 0);
-        hp.fixed_view::<3, 3>(0, P) + hp.fixed_view::<3, 2>(0, PSI) * l_cols.transpose()
+        // H P H^T with H = [I, 0, 0, L]: P_pp + L P_psi,p + (..)^T + L P_psi,psi L^T.
+        let p_pp = self.cov.fixed_view::<3, 3>(P, P);
+        let p_psip = self.cov.fixed_view::<2, 3>(PSI, P);
+        let p_psipsi = self.cov.fixed_view::<2, 2>(PSI, PSI);
+        let cross = l_cols * p_psip;
+        p_pp + cross + cross.transpose() + l_cols * p_psipsi * l_cols.transpose()
     }
 
     /// Innovation of a position fix `residual = z - h(x)` with noise `r`
@@ -275,10 +266,49 @@ impl ErrorStateFilter {
     /// True when every covariance entry is finite and the diagonal is
     /// non-negative: the guard against a poisoned filter.
     pub fn is_healthy(&self) -> bool {
-        self.cov.iter().all(|x| x.is_finite())
+        // A sum is finite only if every term is; four partial sums keep the
+        // check short on the per-sample path.
+        let mut acc = [0.0f64; 4];
+        for chunk in self.cov.as_slice().chunks(4) {
+            for (a, x) in acc.iter_mut().zip(chunk) {
+                *a += x;
+            }
+        }
+        (acc.iter().sum::<f64>() + self.bias.sum() + self.tilt.sum()).is_finite()
             && (0..N).all(|i| self.cov[(i, i)] >= 0.0)
-            && self.bias.iter().all(|x| x.is_finite())
-            && self.tilt.iter().all(|x| x.is_finite())
+    }
+}
+
+/// `exp(-x)`: by its series for the tiny `x` of one AHRS step (exact to
+/// rounding there), else by `exp`.
+#[inline]
+fn decay_factor(x: f64) -> f64 {
+    if x < 1e-3 {
+        1.0 - x * (1.0 - x * (0.5 - x / 6.0))
+    } else {
+        (-x).exp()
+    }
+}
+
+/// Replaces every column `c` of `m` by `Phi c`, with `Phi = I + E`: `d`
+/// from velocity into position, `g` from bias and tilt into velocity, and
+/// `decay` on the tilt. Each block is read before it is overwritten.
+#[inline]
+fn apply_transition_to_columns(m: &mut Cov, d: f64, g: &SMatrix<f64, 3, 5>, decay: f64) {
+    let g: [[f64; 5]; 3] = std::array::from_fn(|i| std::array::from_fn(|k| g[(i, k)]));
+    for col in m.as_mut_slice().chunks_exact_mut(N) {
+        let v = [col[V], col[V + 1], col[V + 2]];
+        let bp = [col[B], col[B + 1], col[B + 2], col[PSI], col[PSI + 1]];
+        for i in 0..3 {
+            col[P + i] += d * v[i];
+            col[V + i] += g[i][0] * bp[0]
+                + g[i][1] * bp[1]
+                + g[i][2] * bp[2]
+                + g[i][3] * bp[3]
+                + g[i][4] * bp[4];
+        }
+        col[PSI] *= decay;
+        col[PSI + 1] *= decay;
     }
 }
 
@@ -329,6 +359,7 @@ mod tests {
         let g = f.transition_block(d, &c_b_n, &c_g_n, &f_g);
         phi.fixed_view_mut::<3, 5>(V, B).copy_from(&g);
         let decay = (-d / 60.0f64).exp();
+        assert!((decay_factor(d / 60.0) - decay).abs() < 1e-16);
         phi[(PSI, PSI)] = decay;
         phi[(PSI + 1, PSI + 1)] = decay;
         let mut dense = phi * f.cov * phi.transpose();

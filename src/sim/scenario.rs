@@ -88,8 +88,8 @@ impl SensorSpec {
             accel_bias_mg: 2.0,
             // Sample-to-sample attitude noise of a gyro-stabilised AHRS is
             // small; its slow errors are the tilt wander below.
-            tilt_noise_deg: 0.003,
-            heading_noise_deg: 0.005,
+            tilt_noise_deg: 0.001,
+            heading_noise_deg: 0.002,
             tilt_wander_deg: 0.03,
             tracker_noise_um: 15.0,
             tracker_noise_um_per_m: 5.0,
