@@ -131,12 +131,11 @@ impl ErrorStateFilter {
         }
         let decay = decay_factor(d / self.noise.tilt_time);
         let g = self.transition_block(d, c_b_n, c_g_n, f_g);
-        // P <- Phi P Phi^T. Phi P applies Phi to every column of P (P is
-        // column-major, so each column is contiguous); Phi (Phi P)^T then
-        // gives (Phi P Phi^T)^T, which is the same symmetric matrix.
+        // P <- Phi P Phi^T in two passes over nalgebra's column-major
+        // storage: A = Phi P applies Phi to every column, A Phi^T combines
+        // whole columns. Both only touch contiguous memory.
         apply_transition_to_columns(&mut self.cov, d, &g, decay);
-        self.cov.transpose_mut();
-        apply_transition_to_columns(&mut self.cov, d, &g, decay);
+        apply_transition_from_right(&mut self.cov, d, &g, decay);
         let next = &mut self.cov;
         // Process noise.
         let nm = &self.noise;
@@ -221,19 +220,27 @@ impl ErrorStateFilter {
         r: &Vector3<f64>,
         l_cols: &SMatrix<f64, 3, 2>,
     ) -> ErrorVector {
-        let p = &self.cov;
-        let hp: SMatrix<f64, 3, N> =
-            p.fixed_view::<3, N>(P, 0) + l_cols * p.fixed_view::<2, N>(PSI, 0);
-        let k: SMatrix<f64, N, 3> = hp.transpose() * s_inv;
-        // Joseph form, with H's sparsity: A = P - K H P; P+ = A - (A H^T - K R) K^T.
-        let a = p - k * hp;
-        let aht: SMatrix<f64, N, 3> =
-            a.fixed_view::<N, 3>(0, P) + a.fixed_view::<N, 2>(0, PSI) * l_cols.transpose();
-        let kr = k * Matrix3::from_diagonal(r);
-        let mut next = a - (aht - kr) * k.transpose();
+        // P H^T = P[:, p] + P[:, psi] L^T: whole columns, contiguous in
+        // nalgebra's column-major storage.
+        let pht: SMatrix<f64, N, 3> = self.cov.fixed_columns::<3>(P).into_owned()
+            + self.cov.fixed_columns::<2>(PSI).into_owned() * l_cols.transpose();
+        let k: SMatrix<f64, N, 3> = pht * s_inv;
+        // Joseph form, with H's sparsity: A = P - K (P H^T)^T, then
+        // P+ = A - (A H^T - K R) K^T (zero in exact arithmetic; it keeps
+        // P+ positive where the plain form could round it astray).
+        subtract_outer(&mut self.cov, &k, &pht);
+        let aht: SMatrix<f64, N, 3> = self.cov.fixed_columns::<3>(P).into_owned()
+            + self.cov.fixed_columns::<2>(PSI).into_owned() * l_cols.transpose();
+        let correction = aht - k * Matrix3::from_diagonal(r);
+        subtract_outer(&mut self.cov, &correction, &k);
         // Keep it exactly symmetric.
-        next = (next + next.transpose()) * 0.5;
-        self.cov = next;
+        for j in 0..N {
+            for i in 0..j {
+                let m = 0.5 * (self.cov[(i, j)] + self.cov[(j, i)]);
+                self.cov[(i, j)] = m;
+                self.cov[(j, i)] = m;
+            }
+        }
         let dx = k * residual;
         self.bias += dx.fixed_rows::<3>(B);
         self.tilt += dx.fixed_rows::<2>(PSI);
@@ -276,6 +283,51 @@ impl ErrorStateFilter {
         }
         (acc.iter().sum::<f64>() + self.bias.sum() + self.tilt.sum()).is_finite()
             && (0..N).all(|i| self.cov[(i, i)] >= 0.0)
+    }
+}
+
+/// Replaces `m` by `m Phi^T` (see [`apply_transition_to_columns`]): column
+/// `p_i` gains `d` times column `v_i`, column `v_i` gains the bias and tilt
+/// columns weighted by row `i` of `g`, and the tilt columns decay.
+#[inline]
+fn apply_transition_from_right(m: &mut Cov, d: f64, g: &SMatrix<f64, 3, 5>, decay: f64) {
+    let s = m.as_mut_slice();
+    let col = |j: usize| j * N..(j + 1) * N;
+    for i in 0..3 {
+        let (head, tail) = s.split_at_mut(col(V + i).start);
+        for (x, v) in head[col(P + i)].iter_mut().zip(&tail[..N]) {
+            *x += d * v;
+        }
+    }
+    let src = [B, B + 1, B + 2, PSI, PSI + 1];
+    for i in 0..3 {
+        let mut acc = [0.0f64; N];
+        for (k, &j) in src.iter().enumerate() {
+            let w = g[(i, k)];
+            for (a, x) in acc.iter_mut().zip(&s[col(j)]) {
+                *a += w * x;
+            }
+        }
+        for (x, a) in s[col(V + i)].iter_mut().zip(&acc) {
+            *x += a;
+        }
+    }
+    for x in &mut s[col(PSI).start..col(PSI + 1).end] {
+        *x *= decay;
+    }
+}
+
+/// `m -= a b^T` for two N x 3 matrices, column by column.
+#[inline]
+fn subtract_outer(m: &mut Cov, a: &SMatrix<f64, N, 3>, b: &SMatrix<f64, N, 3>) {
+    for (j, col) in m.as_mut_slice().chunks_exact_mut(N).enumerate() {
+        for kk in 0..3 {
+            let coef = b[(j, kk)];
+            let a_col = a.fixed_columns::<1>(kk);
+            for (x, ai) in col.iter_mut().zip(a_col.iter()) {
+                *x -= ai * coef;
+            }
+        }
     }
 }
 

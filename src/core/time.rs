@@ -37,27 +37,56 @@ impl Timestamp {
     }
 }
 
+impl Timestamp {
+    /// The decimal text of [`Display`](fmt::Display) into `buf`, returning
+    /// its length: the allocation-free, `fmt`-free path the CSV writers use.
+    pub fn format_into(self, buf: &mut [u8; 32]) -> usize {
+        let abs = self.0.unsigned_abs();
+        let (mut secs, frac) = (abs / 1_000_000_000, abs % 1_000_000_000);
+        // Fraction: nine digits, trailing zeros trimmed, at least one kept.
+        let mut f = [b'0'; 9];
+        let mut x = frac;
+        for d in f.iter_mut().rev() {
+            *d = b'0' + (x % 10) as u8;
+            x /= 10;
+        }
+        let mut flen = 9;
+        while flen > 1 && f[flen - 1] == b'0' {
+            flen -= 1;
+        }
+        // Integer part, written backwards into a scratch array.
+        let mut int = [0u8; 20];
+        let mut ilen = 0;
+        loop {
+            int[19 - ilen] = b'0' + (secs % 10) as u8;
+            ilen += 1;
+            secs /= 10;
+            if secs == 0 {
+                break;
+            }
+        }
+        let mut n = 0;
+        if self.0 < 0 {
+            buf[0] = b'-';
+            n = 1;
+        }
+        buf[n..n + ilen].copy_from_slice(&int[20 - ilen..]);
+        n += ilen;
+        buf[n] = b'.';
+        n += 1;
+        buf[n..n + flen].copy_from_slice(&f[..flen]);
+        n + flen
+    }
+}
+
 /// Seconds with nine decimals, trailing zeros trimmed (at least one
 /// decimal): exact, and the form `t_s` is written in.
 impl fmt::Display for Timestamp {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let ns = self.0;
-        let sign = if ns < 0 { "-" } else { "" };
-        let abs = ns.unsigned_abs();
-        let (secs, frac) = (abs / 1_000_000_000, abs % 1_000_000_000);
-        let mut digits = [b'0'; 9];
-        let mut x = frac;
-        for d in digits.iter_mut().rev() {
-            *d = b'0' + (x % 10) as u8;
-            x /= 10;
-        }
-        let mut end = 9;
-        while end > 1 && digits[end - 1] == b'0' {
-            end -= 1;
-        }
-        // Digits are ASCII by construction.
-        let frac = std::str::from_utf8(&digits[..end]).map_err(|_| fmt::Error)?;
-        write!(f, "{sign}{secs}.{frac}")
+        let mut buf = [0u8; 32];
+        let n = self.format_into(&mut buf);
+        // ASCII by construction.
+        f.write_str(std::str::from_utf8(&buf[..n]).map_err(|_| fmt::Error)?)
     }
 }
 
@@ -179,6 +208,8 @@ mod tests {
         assert_eq!(Timestamp(1_500_000_000).to_string(), "1.5");
         assert_eq!(Timestamp(2_000_000_000).to_string(), "2.0");
         assert_eq!(Timestamp(-5_000_001).to_string(), "-0.005000001");
+        assert_eq!(Timestamp(i64::MIN).to_string(), "-9223372036.854775808");
+        assert_eq!(Timestamp(0).to_string(), "0.0");
     }
 
     proptest! {

@@ -225,7 +225,25 @@ impl<'a, const N: usize> Row<'a, N> {
         let mut count = 0;
         let mut pos = 0;
         let mut extra_at = None;
-        for part in line.split(',') {
+        // Split on the byte: ',' is ASCII, so every piece is valid UTF-8,
+        // and a byte search is much cheaper than the char searcher.
+        let bytes = line.as_bytes();
+        let mut from = 0;
+        // Split at the byte: ',' is ASCII, so every cut is a char boundary,
+        // and a byte scan is much cheaper than the char searcher.
+        let pieces = std::iter::from_fn(|| {
+            if from > bytes.len() {
+                return None;
+            }
+            let end = bytes[from..]
+                .iter()
+                .position(|&b| b == b',')
+                .map_or(bytes.len(), |i| from + i);
+            let piece = &line[from..end];
+            from = end + 1;
+            Some(piece)
+        });
+        for part in pieces {
             let lead = leading_space(part);
             if count < N {
                 fields[count] = part.trim();
@@ -347,16 +365,22 @@ impl TimeOrder {
     }
 }
 
-/// Formats numbers for the writers: shortest round-trip form (`ryu`), so
+/// Formats numbers for the writers: shortest round-trip form (`zmij`, dtolnay's successor to `ryu`), so
 /// the text is exact and the same on every platform; `inf` and `NaN` as
-/// `ryu` spells them. The buffer is reused, nothing is allocated.
+/// `zmij` spells them. The buffer is reused, nothing is allocated.
 #[derive(Default)]
-pub(crate) struct Numbers(ryu::Buffer);
+pub(crate) struct Numbers(zmij::Buffer);
 
 impl Numbers {
     #[inline]
     pub(crate) fn write(&mut self, out: &mut impl io::Write, x: f64) -> io::Result<()> {
         out.write_all(self.0.format(x).as_bytes())
+    }
+
+    /// The text of `x`, borrowed from the reused buffer.
+    #[inline]
+    pub(crate) fn format(&mut self, x: f64) -> &str {
+        self.0.format(x)
     }
 
     /// `,x` for each `x`.

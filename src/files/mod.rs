@@ -18,7 +18,7 @@
 //!   a caller may collect every error of a file or stop at the first.
 //!
 //! The readers reuse one line buffer and split into fixed-size arrays, the
-//! writers format into a `BufWriter` with a reused `ryu::Buffer`: nothing
+//! writers format into a `BufWriter` with a reused `zmij::Buffer`: nothing
 //! is allocated per row (except to build an error).
 
 mod ahrs;

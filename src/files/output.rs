@@ -11,7 +11,7 @@ pub const OUTPUT_COLUMNS: [&str; 9] = [
 ];
 
 /// Writes `OUT.csv`. Deterministic text: `t_s` exact from the integer
-/// time stamp, numbers in `ryu`'s shortest round-trip form, so a replay of
+/// time stamp, numbers in the shortest round-trip form (`zmij`), so a replay of
 /// the same input gives the same bytes. An `invalid` row leaves position
 /// and velocity empty (there is no estimate) and has `sigma_m` `inf`. No
 /// allocation per row.
@@ -33,16 +33,25 @@ impl<W: Write> OutputWriter<W> {
     }
 
     pub fn write(&mut self, s: &FusedState) -> io::Result<()> {
-        write!(self.out, "{},{}", s.t, s.mode.as_str())?;
+        // The row is assembled on the stack and written once: many tiny
+        // writes into the BufWriter cost more than the formatting.
+        let mut line = Line::default();
+        let mut t = [0u8; 32];
+        let n = s.t.format_into(&mut t);
+        line.push(&t[..n]);
+        line.push(b",");
+        line.push(s.mode.as_str().as_bytes());
         if s.mode == Mode::Invalid {
-            return self.out.write_all(b",,,,,,,inf\n");
+            line.push(b",,,,,,,inf\n");
+        } else {
+            let (p, v) = (&s.position, &s.velocity);
+            for x in [p.x, p.y, p.z, v.x, v.y, v.z, s.sigma_horizontal()] {
+                line.push(b",");
+                line.push(self.num.format(x).as_bytes());
+            }
+            line.push(b"\n");
         }
-        let (p, v) = (&s.position, &s.velocity);
-        self.num.write_fields(
-            &mut self.out,
-            &[p.x, p.y, p.z, v.x, v.y, v.z, s.sigma_horizontal()],
-        )?;
-        self.out.write_all(b"\n")
+        self.out.write_all(line.as_bytes())
     }
 
     pub fn flush(&mut self) -> io::Result<()> {
@@ -52,5 +61,34 @@ impl<W: Write> OutputWriter<W> {
     /// Flushes and returns the underlying writer.
     pub fn finish(self) -> io::Result<W> {
         self.out.into_inner().map_err(|e| e.into_error())
+    }
+}
+
+/// A fixed stack buffer for one output row: 9 fields of at most 25 bytes.
+struct Line {
+    buf: [u8; 320],
+    len: usize,
+}
+
+impl Default for Line {
+    fn default() -> Self {
+        Self {
+            buf: [0; 320],
+            len: 0,
+        }
+    }
+}
+
+impl Line {
+    #[inline]
+    fn push(&mut self, bytes: &[u8]) {
+        // Cannot overflow: the longest number zmij writes is 24 bytes.
+        let end = (self.len + bytes.len()).min(self.buf.len());
+        self.buf[self.len..end].copy_from_slice(&bytes[..end - self.len]);
+        self.len = end;
+    }
+
+    fn as_bytes(&self) -> &[u8] {
+        &self.buf[..self.len]
     }
 }
