@@ -1,5 +1,6 @@
 //! Pure maths and estimation: no I/O, no async, no clocks.
 
+pub mod calibration;
 pub mod conventions;
 pub mod earth;
 pub mod engine;

@@ -35,13 +35,19 @@ pub fn fit_plane(points: &[Vector3<f64>]) -> Option<PlaneFit> {
     order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
     let (smallest, middle, largest) = (order[0], order[1], order[2]);
     // Collinear (or coincident) points: the two smallest eigenvalues vanish.
-    if !(eig.eigenvalues[middle] > 1e-12 * eig.eigenvalues[largest].max(f64::MIN_POSITIVE)) {
+    let spread = eig.eigenvalues[middle] > 1e-12 * eig.eigenvalues[largest].max(f64::MIN_POSITIVE);
+    if !spread {
         return None;
     }
     let normal = eig.eigenvectors.column(smallest).normalize();
     let residuals: Vec<f64> = points.iter().map(|p| (p - centroid).dot(&normal)).collect();
     let rms = (residuals.iter().map(|r| r * r).sum::<f64>() / n).sqrt();
-    Some(PlaneFit { centroid, normal, residuals, rms })
+    Some(PlaneFit {
+        centroid,
+        normal,
+        residuals,
+        rms,
+    })
 }
 
 /// A least-squares circle in 3D.
@@ -86,7 +92,11 @@ pub fn fit_circle(points: &[Vector3<f64>]) -> Option<CircleFit> {
     let plane = fit_plane(points)?;
     let normal = plane.normal;
     // In-plane basis: any unit vector orthogonal to the normal.
-    let helper = if normal.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let helper = if normal.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
     let e1 = (helper - normal * normal.dot(&helper)).normalize();
     let e2 = normal.cross(&e1);
     let q: Vec<[f64; 2]> = points
@@ -122,7 +132,9 @@ pub fn fit_circle(points: &[Vector3<f64>]) -> Option<CircleFit> {
             jtj += j * j.transpose();
             jtr += j * res;
         }
-        let Some(step) = jtj.lu().solve(&-jtr) else { break };
+        let Some(step) = jtj.lu().solve(&-jtr) else {
+            break;
+        };
         a += step.x;
         b += step.y;
         r += step.z;
@@ -230,7 +242,8 @@ pub fn fit_frame(model: &[Vector3<f64>], measured: &[Vector3<f64>]) -> Option<Fr
     let from: Vec<Vector3<f64>> = model.iter().map(|p| p - cm).collect();
     let to: Vec<Vector3<f64>> = measured.iter().map(|p| p - cd).collect();
     let (rotation, s) = fit_rotation(&from, &to, None)?;
-    if !(s[1] > 1e-9 * s[0]) {
+    let spread = s[1] > 1e-9 * s[0];
+    if !spread {
         return None;
     }
     let translation = cd - rotation * cm;
@@ -240,7 +253,12 @@ pub fn fit_frame(model: &[Vector3<f64>], measured: &[Vector3<f64>]) -> Option<Fr
         .map(|(m, d)| d - (rotation * m + translation))
         .collect();
     let sum_sq = residuals.iter().map(|r| r.norm_squared()).sum();
-    Some(FrameFit { rotation, translation, residuals, sum_sq })
+    Some(FrameFit {
+        rotation,
+        translation,
+        residuals,
+        sum_sq,
+    })
 }
 
 /// Covariance (in the model frame, per unit variance of each point
@@ -284,7 +302,13 @@ mod tests {
 
     #[test]
     fn plane_fit_recovers_normal_and_distances() {
-        let pts = circle_points(Vector3::new(4.0, -1.0, 0.5), Vector3::new(0.1, 0.2, 1.0), 0.2, 10, 0.5);
+        let pts = circle_points(
+            Vector3::new(4.0, -1.0, 0.5),
+            Vector3::new(0.1, 0.2, 1.0),
+            0.2,
+            10,
+            0.5,
+        );
         let fit = fit_plane(&pts).unwrap();
         let truth = Vector3::new(0.1, 0.2, 1.0).normalize();
         assert!(fit.normal.cross(&truth).norm() < 1e-12);
@@ -298,7 +322,9 @@ mod tests {
 
     #[test]
     fn plane_fit_rejects_collinear_points() {
-        let pts: Vec<_> = (0..5).map(|k| Vector3::new(1.0, 2.0, 3.0) * k as f64).collect();
+        let pts: Vec<_> = (0..5)
+            .map(|k| Vector3::new(1.0, 2.0, 3.0) * k as f64)
+            .collect();
         assert!(fit_plane(&pts).is_none());
         assert!(fit_plane(&pts[..2]).is_none());
     }
@@ -356,7 +382,9 @@ mod tests {
         .unwrap();
         assert!((g - r).amax() < 1e-12);
         assert!(three_point_axes(&t, &t, &Vector3::x()).is_none());
-        assert!(three_point_axes(&Vector3::zeros(), &Vector3::x(), &(Vector3::x() * 2.0)).is_none());
+        assert!(
+            three_point_axes(&Vector3::zeros(), &Vector3::x(), &(Vector3::x() * 2.0)).is_none()
+        );
     }
 
     #[test]

@@ -34,7 +34,9 @@
 //! above the threshold, and the fit repeated.
 
 use super::geometry::{fit_frame, fit_rotation, frame_fit_rotation_covariance};
-use super::{CalibrationError, Phase, PoseEstimate, Session, TargetGeometry, row_c_g_n, so3, validate};
+use super::{
+    CalibrationError, Phase, PoseEstimate, Session, TargetGeometry, row_c_g_n, so3, validate,
+};
 use crate::core::conventions::{Table2Angles, nearest_rotation};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
@@ -79,7 +81,7 @@ impl Default for JointOptions {
 }
 
 /// Why a row was left out.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum OutlierKind {
     /// The three points do not fit the target geometry (a mis-measured point).
     PointFit,
@@ -204,7 +206,10 @@ impl Problem<'_> {
             }
             let y = &ys[row.station];
             let r = self.residual(k, x, y);
-            let w = self.covariance(k, y, noise).try_inverse().unwrap_or_else(Matrix3::zeros);
+            let w = self
+                .covariance(k, y, noise)
+                .try_inverse()
+                .unwrap_or_else(Matrix3::zeros);
             c += r.dot(&(w * r));
         }
         c
@@ -224,10 +229,15 @@ impl Problem<'_> {
             if !used[k] {
                 continue;
             }
-            let Some(b) = self.block[row.station] else { continue };
+            let Some(b) = self.block[row.station] else {
+                continue;
+            };
             let y = &ys[row.station];
             let r = self.residual(k, x, y);
-            let w = self.covariance(k, y, noise).try_inverse().unwrap_or_else(Matrix3::zeros);
+            let w = self
+                .covariance(k, y, noise)
+                .try_inverse()
+                .unwrap_or_else(Matrix3::zeros);
             let jinv = so3::right_jacobian_inv(&r);
             let jx = jinv * y * row.s;
             let jy = -jinv;
@@ -251,7 +261,13 @@ impl Problem<'_> {
     }
 
     /// Levenberg-Marquardt on SO(3); returns the iterations used.
-    fn refine(&self, used: &[bool], x: &mut Matrix3<f64>, ys: &mut [Matrix3<f64>], noise: Noise) -> usize {
+    fn refine(
+        &self,
+        used: &[bool],
+        x: &mut Matrix3<f64>,
+        ys: &mut [Matrix3<f64>],
+        noise: Noise,
+    ) -> usize {
         let mut lambda = 1e-6;
         let mut cost = self.cost(used, x, ys, noise);
         for it in 0..100 {
@@ -294,7 +310,12 @@ impl Problem<'_> {
         100
     }
 
-    fn apply(&self, x: &Matrix3<f64>, ys: &[Matrix3<f64>], step: &DVector<f64>) -> (Matrix3<f64>, Vec<Matrix3<f64>>) {
+    fn apply(
+        &self,
+        x: &Matrix3<f64>,
+        ys: &[Matrix3<f64>],
+        step: &DVector<f64>,
+    ) -> (Matrix3<f64>, Vec<Matrix3<f64>>) {
         let v = |i: usize| Vector3::new(step[i], step[i + 1], step[i + 2]);
         let tx = x * so3::exp(&v(0));
         let tys = ys
@@ -309,7 +330,12 @@ impl Problem<'_> {
     }
 
     /// Variance components of the AHRS noise from the attitude residuals.
-    fn estimate_noise(&self, used: &[bool], x: &Matrix3<f64>, ys: &[Matrix3<f64>]) -> Option<Noise> {
+    fn estimate_noise(
+        &self,
+        used: &[bool],
+        x: &Matrix3<f64>,
+        ys: &[Matrix3<f64>],
+    ) -> Option<Noise> {
         let (mut sum_h, mut sum_v, mut tr_h, mut tr_v, mut n) = (0.0, 0.0, 0.0, 0.0, 0usize);
         for (k, row) in self.rows.iter().enumerate() {
             if !used[k] {
@@ -341,15 +367,26 @@ impl Problem<'_> {
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 /// The closed-form start for `X`: the axes of the body and target relative
 /// rotations within each station are related by `X`.
-fn closed_form_x(rows: &[RowData], used: &[bool], nstations: usize, opts: &JointOptions) -> Result<Matrix3<f64>, CalibrationError> {
+fn closed_form_x(
+    rows: &[RowData],
+    used: &[bool],
+    nstations: usize,
+    opts: &JointOptions,
+) -> Result<Matrix3<f64>, CalibrationError> {
     let (mut from, mut to, mut w) = (Vec::new(), Vec::new(), Vec::new());
     for s in 0..nstations {
-        let idx: Vec<usize> = (0..rows.len()).filter(|&k| used[k] && rows[k].station == s).collect();
+        let idx: Vec<usize> = (0..rows.len())
+            .filter(|&k| used[k] && rows[k].station == s)
+            .collect();
         // At most about 3000 pairs per station.
         let stride = (idx.len() * idx.len() / 6_000).max(1);
         for (a, &j) in idx.iter().enumerate() {
@@ -377,7 +414,8 @@ fn closed_form_x(rows: &[RowData], used: &[bool], nstations: usize, opts: &Joint
         )));
     }
     let (x, s) = fit_rotation(&from, &to, Some(&w)).expect("non-empty");
-    if !(s[1] > 1e-3 * s[0]) {
+    let two_axes = s[1] > 1e-3 * s[0];
+    if !two_axes {
         return Err(CalibrationError::Unobservable(
             "every attitude change is a rotation about one and the same axis, so C_t^b is undetermined about that axis; add rows turned about a second axis (another turntable phase or poses)".into(),
         ));
@@ -413,28 +451,53 @@ fn angle_jacobian(y: &Matrix3<f64>) -> Matrix3<f64> {
 }
 
 /// The joint least-squares method on a whole session.
-pub fn solve_joint(session: &Session, target: &TargetGeometry, opts: &JointOptions) -> Result<JointSolution, CalibrationError> {
+pub fn solve_joint(
+    session: &Session,
+    target: &TargetGeometry,
+    opts: &JointOptions,
+) -> Result<JointSolution, CalibrationError> {
     validate(session).map_err(|mut e| e.swap_remove(0))?;
     let nstations = session.stations.len();
     let mut rows = Vec::with_capacity(session.rows.len());
     for (k, obs) in session.rows.iter().enumerate() {
-        let fit = fit_frame(&target.points, &obs.points).ok_or(CalibrationError::DegenerateRow { row: k })?;
-        rows.push(RowData { station: obs.station, r: obs.c_b_g, s: fit.rotation, point_ss: fit.sum_sq });
+        let fit = fit_frame(&target.points, &obs.points)
+            .ok_or(CalibrationError::DegenerateRow { row: k })?;
+        rows.push(RowData {
+            station: obs.station,
+            r: obs.c_b_g,
+            s: fit.rotation,
+            point_ss: fit.sum_sq,
+        });
     }
-    let unit_cov = frame_fit_rotation_covariance(&target.points).ok_or(CalibrationError::DegenerateRow { row: 0 })?;
+    let unit_cov = frame_fit_rotation_covariance(&target.points)
+        .ok_or(CalibrationError::DegenerateRow { row: 0 })?;
 
     // Tracker noise per station, robustly from the Kabsch residuals.
     let mut all: Vec<f64> = rows.iter().map(|r| r.point_ss).collect();
     let pooled = median(&mut all) / MEDIAN_CHI2_3;
     let tracker_var: Vec<f64> = (0..nstations)
         .map(|s| {
-            let mut v: Vec<f64> = rows.iter().filter(|r| r.station == s).map(|r| r.point_ss).collect();
-            let var = if v.len() >= 8 { median(&mut v) / MEDIAN_CHI2_3 } else { pooled };
+            let mut v: Vec<f64> = rows
+                .iter()
+                .filter(|r| r.station == s)
+                .map(|r| r.point_ss)
+                .collect();
+            let var = if v.len() >= 8 {
+                median(&mut v) / MEDIAN_CHI2_3
+            } else {
+                pooled
+            };
             var.max(MIN_TRACKER_SIGMA * MIN_TRACKER_SIGMA)
         })
         .collect();
-    let point_normalized: Vec<f64> = rows.iter().map(|r| (r.point_ss / tracker_var[r.station]).sqrt()).collect();
-    let mut used: Vec<bool> = point_normalized.iter().map(|&d| d <= opts.outlier_threshold).collect();
+    let point_normalized: Vec<f64> = rows
+        .iter()
+        .map(|r| (r.point_ss / tracker_var[r.station]).sqrt())
+        .collect();
+    let mut used: Vec<bool> = point_normalized
+        .iter()
+        .map(|&d| d <= opts.outlier_threshold)
+        .collect();
     let mut outliers: Vec<Outlier> = (0..rows.len())
         .filter(|&k| !used[k])
         .map(|k| Outlier {
@@ -444,14 +507,20 @@ pub fn solve_joint(session: &Session, target: &TargetGeometry, opts: &JointOptio
             magnitude: (rows[k].point_ss / 3.0).sqrt(),
         })
         .collect();
-    let station_rows: Vec<usize> = (0..nstations).map(|s| rows.iter().filter(|r| r.station == s).count()).collect();
+    let station_rows: Vec<usize> = (0..nstations)
+        .map(|s| rows.iter().filter(|r| r.station == s).count())
+        .collect();
     let too_many = |used: &[bool]| {
         (0..nstations).find_map(|s| {
-            let dropped = (0..rows.len()).filter(|&k| rows[k].station == s && !used[k]).count();
-            (dropped as f64 > opts.max_outlier_fraction * station_rows[s] as f64).then(|| CalibrationError::TooManyOutliers {
-                station: session.stations[s].clone(),
-                excluded: dropped,
-                rows: station_rows[s],
+            let dropped = (0..rows.len())
+                .filter(|&k| rows[k].station == s && !used[k])
+                .count();
+            (dropped as f64 > opts.max_outlier_fraction * station_rows[s] as f64).then(|| {
+                CalibrationError::TooManyOutliers {
+                    station: session.stations[s].clone(),
+                    excluded: dropped,
+                    rows: station_rows[s],
+                }
             })
         })
     };
@@ -469,21 +538,37 @@ pub fn solve_joint(session: &Session, target: &TargetGeometry, opts: &JointOptio
         }
     }
     if let Some(s) = block.iter().position(Option::is_none) {
-        return Err(CalibrationError::Unobservable(format!("station {} has no usable rows", session.stations[s])));
+        return Err(CalibrationError::Unobservable(format!(
+            "station {} has no usable rows",
+            session.stations[s]
+        )));
     }
-    let problem = Problem { rows: &rows, sigma_s, block, nparams };
+    let problem = Problem {
+        rows: &rows,
+        sigma_s,
+        block,
+        nparams,
+    };
 
     let start = closed_form_x(&rows, &used, nstations, opts)?;
     let mut x = start;
-    let mut ys: Vec<Matrix3<f64>> = (0..nstations).map(|s| station_start(&rows, &used, s, &x)).collect();
-    let prior = Noise { tilt2: opts.prior_tilt_sigma.powi(2), heading2: opts.prior_heading_sigma.powi(2) };
+    let mut ys: Vec<Matrix3<f64>> = (0..nstations)
+        .map(|s| station_start(&rows, &used, s, &x))
+        .collect();
+    let prior = Noise {
+        tilt2: opts.prior_tilt_sigma.powi(2),
+        heading2: opts.prior_heading_sigma.powi(2),
+    };
     let mut noise = prior;
     let mut iterations = 0;
     loop {
         for _ in 0..30 {
             iterations += problem.refine(&used, &mut x, &mut ys, noise);
-            let Some(new) = problem.estimate_noise(&used, &x, &ys) else { break };
-            let change = ((new.tilt2 / noise.tilt2).ln().abs()).max((new.heading2 / noise.heading2).ln().abs());
+            let Some(new) = problem.estimate_noise(&used, &x, &ys) else {
+                break;
+            };
+            let change = ((new.tilt2 / noise.tilt2).ln().abs())
+                .max((new.heading2 / noise.heading2).ln().abs());
             noise = new;
             if change < 1e-4 {
                 iterations += problem.refine(&used, &mut x, &mut ys, noise);
@@ -496,7 +581,10 @@ pub fn solve_joint(session: &Session, target: &TargetGeometry, opts: &JointOptio
             .map(|k| {
                 let y = &ys[rows[k].station];
                 let r = problem.residual(k, &x, y);
-                let w = problem.covariance(k, y, noise).try_inverse().unwrap_or_else(Matrix3::zeros);
+                let w = problem
+                    .covariance(k, y, noise)
+                    .try_inverse()
+                    .unwrap_or_else(Matrix3::zeros);
                 (k, r.dot(&(w * r)).sqrt(), r.norm())
             })
             .max_by(|a, b| a.1.total_cmp(&b.1));
@@ -506,7 +594,12 @@ pub fn solve_joint(session: &Session, target: &TargetGeometry, opts: &JointOptio
                 if let Some(e) = too_many(&used) {
                     return Err(e);
                 }
-                outliers.push(Outlier { row: k, kind: OutlierKind::Attitude, normalized: d, magnitude: mag });
+                outliers.push(Outlier {
+                    row: k,
+                    kind: OutlierKind::Attitude,
+                    normalized: d,
+                    magnitude: mag,
+                });
             }
             _ => break,
         }
@@ -524,9 +617,11 @@ pub fn solve_joint(session: &Session, target: &TargetGeometry, opts: &JointOptio
     let block3 = |i: usize| Matrix3::from_fn(|a, b| p[(i + a, i + b)]);
     let c_t_b_covariance = block3(0);
     let cov_b = x * c_t_b_covariance * x.transpose();
-    let c_t_b_sigma = Vector3::new(cov_b[(0, 0)], cov_b[(1, 1)], cov_b[(2, 2)]).map(|v| v.max(0.0).sqrt());
+    let c_t_b_sigma =
+        Vector3::new(cov_b[(0, 0)], cov_b[(1, 1)], cov_b[(2, 2)]).map(|v| v.max(0.0).sqrt());
     let max_eig = p.clone().symmetric_eigenvalues().max();
-    if !(max_eig.max(0.0).sqrt() <= opts.max_sigma) {
+    let determined = max_eig.max(0.0).sqrt() <= opts.max_sigma;
+    if !determined {
         return Err(CalibrationError::Unobservable(format!(
             "the rows leave a rotation uncertain by {:.2} deg (1 sigma), more than {:.2} deg: the attitudes do not vary enough",
             max_eig.max(0.0).sqrt().to_degrees(),
@@ -541,14 +636,24 @@ pub fn solve_joint(session: &Session, target: &TargetGeometry, opts: &JointOptio
         let c_g_n = y.transpose();
         let j = angle_jacobian(y);
         let ca = j * covariance * j.transpose();
-        let used_rows: Vec<usize> = (0..rows.len()).filter(|&k| used[k] && rows[k].station == s).collect();
-        let poses: Vec<usize> = used_rows.iter().copied().filter(|&k| session.rows[k].phase == Phase::Pose).collect();
+        let used_rows: Vec<usize> = (0..rows.len())
+            .filter(|&k| used[k] && rows[k].station == s)
+            .collect();
+        let poses: Vec<usize> = used_rows
+            .iter()
+            .copied()
+            .filter(|&k| session.rows[k].phase == Phase::Pose)
+            .collect();
         let scatter_rows = if poses.is_empty() { &used_rows } else { &poses };
         let per_pose = scatter_rows
             .iter()
             .map(|&k| {
                 let c = row_c_g_n(&rows[k].r, &x, &rows[k].s);
-                PoseEstimate { row: k, c_g_n: c, angles: Table2Angles::from_c_g_n(&c) }
+                PoseEstimate {
+                    row: k,
+                    c_g_n: c,
+                    angles: Table2Angles::from_c_g_n(&c),
+                }
             })
             .collect();
         stations.push(JointStation {
@@ -566,7 +671,10 @@ pub fn solve_joint(session: &Session, target: &TargetGeometry, opts: &JointOptio
         .map(|k| {
             let y = &ys[rows[k].station];
             let r = problem.residual(k, &x, y);
-            let w = problem.covariance(k, y, noise).try_inverse().unwrap_or_else(Matrix3::zeros);
+            let w = problem
+                .covariance(k, y, noise)
+                .try_inverse()
+                .unwrap_or_else(Matrix3::zeros);
             RowResidual {
                 row: k,
                 attitude: r,
@@ -581,7 +689,10 @@ pub fn solve_joint(session: &Session, target: &TargetGeometry, opts: &JointOptio
         if o.kind == OutlierKind::Attitude {
             let y = &ys[rows[o.row].station];
             let r = problem.residual(o.row, &x, y);
-            let w = problem.covariance(o.row, y, noise).try_inverse().unwrap_or_else(Matrix3::zeros);
+            let w = problem
+                .covariance(o.row, y, noise)
+                .try_inverse()
+                .unwrap_or_else(Matrix3::zeros);
             o.normalized = r.dot(&(w * r)).sqrt();
             o.magnitude = r.norm();
         }

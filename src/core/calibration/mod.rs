@@ -44,7 +44,12 @@ pub enum Phase {
 }
 
 impl Phase {
-    pub const ALL: [Phase; 4] = [Phase::TurntableZ, Phase::TurntableX, Phase::TurntableY, Phase::Pose];
+    pub const ALL: [Phase; 4] = [
+        Phase::TurntableZ,
+        Phase::TurntableX,
+        Phase::TurntableY,
+        Phase::Pose,
+    ];
     pub const TURNTABLE: [Phase; 3] = [Phase::TurntableX, Phase::TurntableY, Phase::TurntableZ];
 
     /// The name used in SESSION.csv.
@@ -119,9 +124,16 @@ impl Session {
     pub fn groups(&self) -> Vec<Group> {
         let mut groups: Vec<Group> = Vec::new();
         for (i, row) in self.rows.iter().enumerate() {
-            match groups.iter_mut().find(|g| g.station == row.station && g.phase == row.phase) {
+            match groups
+                .iter_mut()
+                .find(|g| g.station == row.station && g.phase == row.phase)
+            {
                 Some(g) => g.rows.push(i),
-                None => groups.push(Group { station: row.station, phase: row.phase, rows: vec![i] }),
+                None => groups.push(Group {
+                    station: row.station,
+                    phase: row.phase,
+                    rows: vec![i],
+                }),
             }
         }
         for g in &mut groups {
@@ -189,7 +201,11 @@ impl TargetGeometry {
 }
 
 fn pair_distances(p: &[Vector3<f64>; 3]) -> [f64; 3] {
-    [(p[1] - p[0]).norm(), (p[2] - p[0]).norm(), (p[2] - p[1]).norm()]
+    [
+        (p[1] - p[0]).norm(),
+        (p[2] - p[0]).norm(),
+        (p[2] - p[1]).norm(),
+    ]
 }
 
 /// `C_g^n` of one row: `(C_b^g C_t^b C_n^t)^T` (eq. 6).
@@ -230,19 +246,42 @@ pub enum CalibrationError {
     #[error(
         "phase {phase} of station {station} has {rows} row(s); a circle needs at least {MIN_CIRCLE_ROWS}"
     )]
-    TooFewRows { station: String, phase: Phase, rows: usize, row: usize },
+    TooFewRows {
+        station: String,
+        phase: Phase,
+        rows: usize,
+        row: usize,
+    },
     #[error(
         "phase {phase} of station {station}: the AHRS puts the {axis} axis {tilt_deg:.1} deg from the vertical (more than {MAX_PHASE_TILT_DEG} deg); the row does not belong to this phase"
     )]
-    PhaseMismatch { station: String, phase: Phase, axis: &'static str, tilt_deg: f64, row: usize },
+    PhaseMismatch {
+        station: String,
+        phase: Phase,
+        axis: &'static str,
+        tilt_deg: f64,
+        row: usize,
+    },
     #[error(
         "phase {phase} of station {station}: the points of o do not define a circle (radius {radius_mm:.3} mm over {rows} rows); place the target away from the turntable axis and turn it"
     )]
-    DegenerateCircle { station: String, phase: Phase, radius_mm: f64, rows: usize, row: usize },
+    DegenerateCircle {
+        station: String,
+        phase: Phase,
+        radius_mm: f64,
+        rows: usize,
+        row: usize,
+    },
     #[error(
         "phase {phase} of station {station}: the {source_name} shows no turning ({turned_deg:.3} deg in all), so the axis sign is unknown"
     )]
-    NoTurning { station: String, phase: Phase, source_name: &'static str, turned_deg: f64, row: usize },
+    NoTurning {
+        station: String,
+        phase: Phase,
+        source_name: &'static str,
+        turned_deg: f64,
+        row: usize,
+    },
     #[error("the three points of this row are collinear or coincident")]
     DegenerateRow { row: usize },
     #[error("the paper method needs a {phase} phase; the session has none")]
@@ -256,7 +295,11 @@ pub enum CalibrationError {
     #[error(
         "station {station}: {excluded} of {rows} rows are outliers, more than the method will drop; the session is inconsistent"
     )]
-    TooManyOutliers { station: String, excluded: usize, rows: usize },
+    TooManyOutliers {
+        station: String,
+        excluded: usize,
+        rows: usize,
+    },
 }
 
 impl CalibrationError {
@@ -284,7 +327,9 @@ pub fn validate(session: &Session) -> Result<(), Vec<CalibrationError>> {
     }
     let mut errors = Vec::new();
     for g in session.groups() {
-        let Some(axis) = g.phase.body_axis() else { continue };
+        let Some(axis) = g.phase.body_axis() else {
+            continue;
+        };
         let station = session.stations[g.station].clone();
         if g.rows.len() < MIN_CIRCLE_ROWS {
             errors.push(CalibrationError::TooFewRows {
@@ -307,7 +352,11 @@ pub fn validate(session: &Session) -> Result<(), Vec<CalibrationError>> {
             }
         }
     }
-    if errors.is_empty() { Ok(()) } else { Err(errors) }
+    if errors.is_empty() {
+        Ok(())
+    } else {
+        Err(errors)
+    }
 }
 
 #[cfg(test)]

@@ -117,7 +117,8 @@ pub fn fit_phase(
         row: first,
     };
     let circle = fit_circle(&o).ok_or_else(|| degenerate(0.0))?;
-    if !(circle.radius >= MIN_CIRCLE_RADIUS_M) {
+    let wide = circle.radius >= MIN_CIRCLE_RADIUS_M;
+    if !wide {
         return Err(degenerate(circle.radius));
     }
     // Turning sense from the points: angle about the (unsigned) normal.
@@ -130,7 +131,8 @@ pub fn fit_phase(
         .map(|w| so3::log(&(w[0].c_b_g.transpose() * w[1].c_b_g)).dot(&e))
         .sum();
     for (source_name, turned) in [("AHRS", ahrs_turn), ("tracker", points_turn)] {
-        if !(turned.abs() >= MIN_TURN_RAD) {
+        let turns = turned.abs() >= MIN_TURN_RAD;
+        if !turns {
             return Err(CalibrationError::NoTurning {
                 station: station.clone(),
                 phase: group.phase,
@@ -154,7 +156,10 @@ pub fn fit_phase(
         cosines += c_t_n.transpose() * axis_n;
     }
     cosines /= rows.len() as f64;
-    let misalignment = rows.iter().map(|r| axis_tilt_from_vertical(&r.c_b_g, axis)).sum::<f64>()
+    let misalignment = rows
+        .iter()
+        .map(|r| axis_tilt_from_vertical(&r.c_b_g, axis))
+        .sum::<f64>()
         / rows.len() as f64;
     Ok(PhaseFit {
         station: group.station,
@@ -184,14 +189,21 @@ pub fn station_from_rows(
         let s = c_t_n(i).ok_or(CalibrationError::DegenerateRow { row: i })?;
         let c = row_c_g_n(&session.rows[i].c_b_g, c_t_b, &s);
         sum += c;
-        per_pose.push(PoseEstimate { row: i, c_g_n: c, angles: Table2Angles::from_c_g_n(&c) });
+        per_pose.push(PoseEstimate {
+            row: i,
+            c_g_n: c,
+            angles: Table2Angles::from_c_g_n(&c),
+        });
     }
     let mean = nearest_rotation(&(sum / rows.len() as f64));
     let angles = Table2Angles::from_c_g_n(&mean.rotation);
     let pick = |f: fn(&Table2Angles) -> f64| {
         let reference = f(&angles);
         // Unwrap around the station's angle so that yaw near +-180 is safe.
-        let v: Vec<f64> = per_pose.iter().map(|p| reference + wrap_pi(f(&p.angles) - reference)).collect();
+        let v: Vec<f64> = per_pose
+            .iter()
+            .map(|p| reference + wrap_pi(f(&p.angles) - reference))
+            .collect();
         AngleStats::of(&v)
     };
     let stats = [pick(|a| a.yaw), pick(|a| a.pitch), pick(|a| a.roll)];
@@ -208,7 +220,10 @@ pub fn station_from_rows(
 }
 
 /// The paper method on a whole session.
-pub fn solve_paper(session: &Session, target: &TargetGeometry) -> Result<PaperSolution, CalibrationError> {
+pub fn solve_paper(
+    session: &Session,
+    target: &TargetGeometry,
+) -> Result<PaperSolution, CalibrationError> {
     validate(session).map_err(|mut e| e.swap_remove(0))?;
     let groups = session.groups();
     let mut phases = Vec::new();
@@ -223,7 +238,11 @@ pub fn solve_paper(session: &Session, target: &TargetGeometry) -> Result<PaperSo
         if fits.is_empty() {
             return Err(CalibrationError::MissingPhase { phase });
         }
-        let mean = fits.iter().map(|f| f.direction_cosines).sum::<Vector3<f64>>() / fits.len() as f64;
+        let mean = fits
+            .iter()
+            .map(|f| f.direction_cosines)
+            .sum::<Vector3<f64>>()
+            / fits.len() as f64;
         raw.set_row(axis, &mean.transpose());
         phases.extend(fits);
     }
@@ -256,5 +275,11 @@ pub fn solve_paper(session: &Session, target: &TargetGeometry) -> Result<PaperSo
         }
         stations.push(station_from_rows(session, s, &rows, poses, eq8, &c_t_b)?);
     }
-    Ok(PaperSolution { phases, c_t_b_raw: raw, c_t_b, orthogonality_residual: nr.orthogonality_residual, stations })
+    Ok(PaperSolution {
+        phases,
+        c_t_b_raw: raw,
+        c_t_b,
+        orthogonality_residual: nr.orthogonality_residual,
+        stations,
+    })
 }

@@ -82,7 +82,17 @@ mod tests {
     #[test]
     fn exp_log_round_trip_over_the_angle_range() {
         let axis = Vector3::new(0.3, -0.5, 0.8).normalize();
-        for &theta in &[0.0, 1e-12, 1e-7, 1e-3, 0.5, 2.0, 3.0, 3.14, std::f64::consts::PI - 1e-9] {
+        for &theta in &[
+            0.0,
+            1e-12,
+            1e-7,
+            1e-3,
+            0.5,
+            2.0,
+            3.0,
+            3.1,
+            std::f64::consts::PI - 1e-9,
+        ] {
             let v = axis * theta;
             let r = exp(&v);
             assert!(orthonormality_error(&r) < 1e-14);

@@ -48,7 +48,11 @@ impl AngleStats {
         let v: Vec<f64> = values.iter().map(|&a| r + wrap_pi(a - r)).collect();
         let mean = v.iter().sum::<f64>() / n as f64;
         let ss: f64 = v.iter().map(|a| (a - mean).powi(2)).sum();
-        let sd_sample = if n > 1 { (ss / (n - 1) as f64).sqrt() } else { f64::NAN };
+        let sd_sample = if n > 1 {
+            (ss / (n - 1) as f64).sqrt()
+        } else {
+            f64::NAN
+        };
         Self {
             n,
             max: v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
@@ -76,7 +80,8 @@ impl AngleStats {
 /// Table 3's statistics of yaw, pitch and roll.
 pub fn table2_statistics(matrices: &[Matrix3<f64>]) -> (Vec<Table2Angles>, [AngleStats; 3]) {
     let angles: Vec<Table2Angles> = matrices.iter().map(Table2Angles::from_c_g_n).collect();
-    let col = |f: fn(&Table2Angles) -> f64| AngleStats::of(&angles.iter().map(f).collect::<Vec<_>>());
+    let col =
+        |f: fn(&Table2Angles) -> f64| AngleStats::of(&angles.iter().map(f).collect::<Vec<_>>());
     let stats = [col(|a| a.yaw), col(|a| a.pitch), col(|a| a.roll)];
     (angles, stats)
 }

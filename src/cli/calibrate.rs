@@ -1,0 +1,935 @@
+//! `trackfuse calibrate --input SESSION.csv --output ALIGN.toml
+//! [--method joint|paper] [--report REPORT.svg] [--target TARGET.toml]`:
+//! `C_t^b` and every station's `C_g^n` from a calibration session
+//! (INTERFACES.md section 6; method in `docs/calibration.md`).
+
+use crate::config::{
+    AlignmentBody, AlignmentFile, AlignmentMethod, AlignmentStation, AnglesDeg, matrix_to_rows,
+};
+use crate::core::calibration::joint::{JointOptions, JointSolution, OutlierKind, solve_joint};
+use crate::core::calibration::paper::{PaperSolution, solve_paper};
+use crate::core::calibration::stats::{AngleStats, table2_statistics};
+use crate::core::calibration::{
+    CalibrationError, Observation, Phase, Session, TargetGeometry, validate,
+};
+use crate::core::conventions::{Euler, Table2Angles, rotation_angle_between};
+use crate::error::{CliError, InputError, Location};
+use nalgebra::{Matrix3, Vector3};
+use serde::Deserialize;
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Which estimator `calibrate` runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Method {
+    /// All rows together by least squares on SO(3) (the default).
+    Joint,
+    /// The paper's turntable method, step by step.
+    Paper,
+}
+
+impl Method {
+    fn alignment_method(self) -> AlignmentMethod {
+        match self {
+            Method::Joint => AlignmentMethod::Joint,
+            Method::Paper => AlignmentMethod::Paper,
+        }
+    }
+}
+
+/// `trackfuse calibrate`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CalibrateArgs {
+    /// The calibration session (SESSION.csv, INTERFACES.md section 6).
+    #[arg(long, value_name = "SESSION.csv")]
+    pub input: PathBuf,
+    /// Where to write the alignment file.
+    #[arg(long, value_name = "ALIGN.toml")]
+    pub output: PathBuf,
+    /// Estimator: `joint` (all rows by least squares) or `paper` (the
+    /// paper's turntable method, with its Table 2 / Table 3 listing).
+    #[arg(long, value_enum, default_value_t = Method::Joint)]
+    pub method: Method,
+    /// Also draw an SVG report: circles, residuals per row, per-pose scatter.
+    #[arg(long, value_name = "REPORT.svg")]
+    pub report: Option<PathBuf>,
+    /// Target geometry (TOML `points_mm = [[..], [..], [..]]`: o, x_t, y_t in
+    /// t); default: the paper's Table 1.
+    #[arg(long, value_name = "TARGET.toml")]
+    pub target: Option<PathBuf>,
+    /// A row whose three point distances differ from the target geometry's
+    /// by more than this is rejected as not a rigid target (mm).
+    #[arg(long, value_name = "MM", default_value_t = 0.5)]
+    pub rigid_tolerance_mm: f64,
+    /// Joint method: rows whose normalised residual exceeds this are named
+    /// and left out.
+    #[arg(long, value_name = "SIGMA", default_value_t = 5.0)]
+    pub outlier_sigma: f64,
+}
+
+/// Column names of SESSION.csv, in the contract's order.
+pub const COLUMNS: [&str; 15] = [
+    "station",
+    "phase",
+    "step",
+    "heading_deg",
+    "pitch_deg",
+    "roll_deg",
+    "o_x",
+    "o_y",
+    "o_z",
+    "x_x",
+    "x_y",
+    "x_z",
+    "y_x",
+    "y_y",
+    "y_z",
+];
+
+/// A session read from a file, with where each row's fields were.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParsedSession {
+    pub session: Session,
+    /// Per row, the 1-based column of each of [`COLUMNS`].
+    pub columns: Vec<[usize; 15]>,
+    pub path: PathBuf,
+}
+
+impl ParsedSession {
+    /// An error located at a row's field.
+    pub fn error_at(&self, row: usize, field: usize, message: String) -> InputError {
+        let line = self.session.rows[row].line;
+        InputError {
+            location: Location::new(&self.path, line, self.columns[row][field]),
+            field: COLUMNS[field].to_string(),
+            message,
+        }
+    }
+
+    /// "line 57 (station poses, pose step 4)".
+    pub fn describe_row(&self, row: usize) -> String {
+        let r = &self.session.rows[row];
+        format!(
+            "line {} (station {}, {} step {})",
+            r.line, self.session.stations[r.station], r.phase, r.step
+        )
+    }
+}
+
+fn file_error(path: &Path, line: usize, column: usize, field: &str, message: String) -> InputError {
+    InputError {
+        location: Location::new(path, line, column),
+        field: field.to_string(),
+        message,
+    }
+}
+
+/// Splits a CSV line at commas: (1-based column, field text).
+fn split_fields(line: &str) -> Vec<(usize, &str)> {
+    let mut out = Vec::new();
+    let mut start = 0;
+    for (i, c) in line.char_indices() {
+        if c == ',' {
+            out.push((start, &line[start..i]));
+            start = i + 1;
+        }
+    }
+    out.push((start, &line[start..]));
+    out.into_iter()
+        .map(|(b, f)| {
+            let lead = f.len() - f.trim_start().len();
+            (line[..b + lead].chars().count() + 1, f.trim())
+        })
+        .collect()
+}
+
+/// Parses SESSION.csv text. Every problem is reported with its line,
+/// column and field: missing, unknown or repeated columns, a wrong number
+/// of fields, a non-number or non-finite number, an unknown phase, a pitch
+/// outside [-90, 90], a duplicate step, and points that are not the rigid
+/// target (a distance off the geometry by more than `rigid_tolerance_m`).
+pub fn parse_session(
+    text: &str,
+    path: &Path,
+    target: &TargetGeometry,
+    rigid_tolerance_m: f64,
+) -> Result<ParsedSession, Vec<InputError>> {
+    let mut errors = Vec::new();
+    let mut map: Option<[usize; 15]> = None;
+    let mut width = 0;
+    let mut session = Session::default();
+    let mut columns = Vec::new();
+    let mut seen: HashMap<(String, Phase, i64), usize> = HashMap::new();
+    let mut last_line = 0;
+    // A byte-order mark, as spreadsheet programs write, is not a column.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    for (i, raw) in text.lines().enumerate() {
+        let lineno = i + 1;
+        last_line = lineno;
+        let line = raw.strip_suffix('\r').unwrap_or(raw);
+        let t = line.trim();
+        if t.is_empty() || t.starts_with('#') {
+            continue;
+        }
+        let fields = split_fields(line);
+        let Some(map) = map else {
+            // The header.
+            let mut m = [usize::MAX; 15];
+            for (k, &(col, name)) in fields.iter().enumerate() {
+                match COLUMNS.iter().position(|c| *c == name) {
+                    Some(c) if m[c] != usize::MAX => errors.push(file_error(
+                        path,
+                        lineno,
+                        col,
+                        name,
+                        "column appears twice in the header".into(),
+                    )),
+                    Some(c) => m[c] = k,
+                    None => errors.push(file_error(
+                        path,
+                        lineno,
+                        col,
+                        name,
+                        format!("unknown column; expected the columns {}", COLUMNS.join(",")),
+                    )),
+                }
+            }
+            for (c, &k) in m.iter().enumerate() {
+                if k == usize::MAX {
+                    errors.push(file_error(
+                        path,
+                        lineno,
+                        line.chars().count() + 1,
+                        COLUMNS[c],
+                        "missing column in the header".into(),
+                    ));
+                }
+            }
+            if !errors.is_empty() {
+                return Err(errors);
+            }
+            width = fields.len();
+            map = Some(m);
+            continue;
+        };
+        if fields.len() != width {
+            let (col, field) = if fields.len() < width {
+                let missing = (0..15).find(|&c| map[c] >= fields.len()).unwrap_or(0);
+                (line.chars().count() + 1, COLUMNS[missing])
+            } else {
+                (fields[width].0, "")
+            };
+            errors.push(file_error(
+                path,
+                lineno,
+                col,
+                field,
+                format!("expected {width} fields, found {}", fields.len()),
+            ));
+            continue;
+        }
+        let before = errors.len();
+        let at = |c: usize| fields[map[c]];
+        let cols: [usize; 15] = std::array::from_fn(|c| at(c).0);
+        let number = |c: usize, errors: &mut Vec<InputError>| -> f64 {
+            let (col, s) = at(c);
+            match s.parse::<f64>() {
+                Ok(v) if v.is_finite() => v,
+                Ok(_) => {
+                    errors.push(file_error(
+                        path,
+                        lineno,
+                        col,
+                        COLUMNS[c],
+                        format!("{s:?} is not a finite number"),
+                    ));
+                    f64::NAN
+                }
+                Err(_) => {
+                    let what = if s.is_empty() {
+                        "empty; expected a number".to_string()
+                    } else {
+                        format!("{s:?} is not a number")
+                    };
+                    errors.push(file_error(path, lineno, col, COLUMNS[c], what));
+                    f64::NAN
+                }
+            }
+        };
+        let (scol, station) = at(0);
+        if station.is_empty() {
+            errors.push(file_error(
+                path,
+                lineno,
+                scol,
+                "station",
+                "empty; expected a station name".into(),
+            ));
+        }
+        let (pcol, phase_s) = at(1);
+        let phase = Phase::parse(phase_s);
+        if phase.is_none() {
+            errors.push(file_error(
+                path,
+                lineno,
+                pcol,
+                "phase",
+                format!("unknown phase {phase_s:?}; expected turntable-z, turntable-x, turntable-y or pose"),
+            ));
+        }
+        let (stcol, step_s) = at(2);
+        let step = match step_s.parse::<i64>() {
+            Ok(v) => Some(v),
+            Err(_) => {
+                errors.push(file_error(
+                    path,
+                    lineno,
+                    stcol,
+                    "step",
+                    format!("{step_s:?} is not an integer"),
+                ));
+                None
+            }
+        };
+        let heading = number(3, &mut errors);
+        let pitch = number(4, &mut errors);
+        let roll = number(5, &mut errors);
+        if pitch.abs() > 90.0 {
+            errors.push(file_error(
+                path,
+                lineno,
+                at(4).0,
+                "pitch_deg",
+                format!("{pitch} is out of range; expected -90 to 90"),
+            ));
+        }
+        let v: Vec<f64> = (6..15).map(|c| number(c, &mut errors)).collect();
+        if let (Some(phase), Some(step)) = (phase, step)
+            && !station.is_empty()
+            && let Some(first) = seen.insert((station.to_string(), phase, step), lineno)
+        {
+            errors.push(file_error(
+                path,
+                lineno,
+                stcol,
+                "step",
+                format!("duplicate step {step} of station {station:?}, phase {phase} (first on line {first})"),
+            ));
+        }
+        if errors.len() > before {
+            continue;
+        }
+        let points = [0, 1, 2].map(|p| Vector3::new(v[3 * p], v[3 * p + 1], v[3 * p + 2]) * 1e-3);
+        let dev = target.rigidity_errors(&points);
+        let off = |d: f64| d.is_nan() || d.abs() > rigid_tolerance_m;
+        if dev.iter().any(|&d| off(d)) {
+            let names = ["|x_t - o|", "|y_t - o|", "|y_t - x_t|"];
+            let nominal = target.distances();
+            let bad: Vec<String> = (0..3)
+                .filter(|&k| off(dev[k]))
+                .map(|k| {
+                    format!(
+                        "{} = {:.4} mm where the target has {:.4} mm",
+                        names[k],
+                        (nominal[k] + dev[k]) * 1e3,
+                        nominal[k] * 1e3
+                    )
+                })
+                .collect();
+            errors.push(file_error(
+                path,
+                lineno,
+                cols[6],
+                "o_x..y_z",
+                format!(
+                    "the points are not the rigid target: {} (tolerance {:.3} mm)",
+                    bad.join(", "),
+                    rigid_tolerance_m * 1e3
+                ),
+            ));
+            continue;
+        }
+        let station_index = match session.stations.iter().position(|s| s == station) {
+            Some(k) => k,
+            None => {
+                session.stations.push(station.to_string());
+                session.stations.len() - 1
+            }
+        };
+        session.rows.push(Observation {
+            station: station_index,
+            phase: phase.expect("checked"),
+            step: step.expect("checked"),
+            c_b_g: Euler::from_deg(heading, pitch, roll).c_b_g(),
+            points,
+            line: lineno,
+        });
+        columns.push(cols);
+    }
+    if map.is_none() {
+        errors.push(file_error(
+            path,
+            last_line.max(1),
+            1,
+            "",
+            format!("no header line; expected {}", COLUMNS.join(",")),
+        ));
+    } else if errors.is_empty() && session.rows.is_empty() {
+        errors.push(file_error(
+            path,
+            last_line.max(1),
+            1,
+            "",
+            "no data rows".into(),
+        ));
+    }
+    if errors.is_empty() {
+        Ok(ParsedSession {
+            session,
+            columns,
+            path: path.to_path_buf(),
+        })
+    } else {
+        Err(errors)
+    }
+}
+
+/// 1-based line and column of a byte offset.
+fn line_column(text: &str, offset: usize) -> (usize, usize) {
+    let offset = offset.min(text.len());
+    let before = &text[..offset];
+    let line = before.matches('\n').count() + 1;
+    let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+    (line, col)
+}
+
+/// Parses a target geometry file: `points_mm = [[..], [..], [..]]`.
+pub fn parse_target(text: &str, path: &Path) -> Result<TargetGeometry, Vec<InputError>> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct TargetFile {
+        points_mm: toml::Spanned<[[f64; 3]; 3]>,
+    }
+    let file: TargetFile = toml::from_str(text).map_err(|e| {
+        let (line, col) = line_column(text, e.span().map_or(0, |s| s.start));
+        vec![file_error(
+            path,
+            line,
+            col,
+            "points_mm",
+            e.message().to_string(),
+        )]
+    })?;
+    let (line, col) = line_column(text, file.points_mm.span().start);
+    let p = file.points_mm.get_ref();
+    if p.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(vec![file_error(
+            path,
+            line,
+            col,
+            "points_mm",
+            "every coordinate must be a finite number".into(),
+        )]);
+    }
+    let points = p.map(|q| Vector3::from(q) * 1e-3);
+    TargetGeometry::new(points).ok_or_else(|| {
+        vec![file_error(
+            path,
+            line,
+            col,
+            "points_mm",
+            "the three points are collinear or coincident; they do not define a frame".into(),
+        )]
+    })
+}
+
+fn read_text(path: &Path) -> Result<String, CliError> {
+    std::fs::read_to_string(path).map_err(|e| {
+        CliError::Input(vec![file_error(
+            path,
+            1,
+            1,
+            "",
+            format!("cannot read the file: {e}"),
+        )])
+    })
+}
+
+/// Reads `--target`, or the paper's Table 1 without one.
+pub fn read_target(path: Option<&Path>) -> Result<TargetGeometry, CliError> {
+    match path {
+        None => Ok(TargetGeometry::paper()),
+        Some(p) => parse_target(&read_text(p)?, p).map_err(CliError::Input),
+    }
+}
+
+/// The column a located calibration error is reported at: the points for a
+/// degenerate row, else the phase.
+fn error_field(e: &CalibrationError) -> usize {
+    match e {
+        CalibrationError::DegenerateRow { .. } => 6,
+        _ => 1,
+    }
+}
+
+/// Turns a calibration failure into the CLI's error (exit code 2): at the
+/// row's line when it has one, else naming the file.
+fn calibration_error(parsed: &ParsedSession, e: &CalibrationError) -> CliError {
+    match e.row() {
+        Some(row) => CliError::Input(vec![parsed.error_at(row, error_field(e), e.to_string())]),
+        None => CliError::Usage(format!("{}: {e}", parsed.path.display())),
+    }
+}
+
+/// Everything `calibrate` produces, before it is written anywhere.
+#[derive(Debug, Clone)]
+pub struct CalibrationOutput {
+    pub alignment: AlignmentFile,
+    /// ALIGN.toml as written (the alignment file plus comment lines).
+    pub toml: String,
+    /// What `calibrate` prints.
+    pub listing: String,
+    /// The SVG report, when `--report` is given.
+    pub report_svg: Option<String>,
+    pub paper: Option<PaperSolution>,
+    pub joint: Option<JointSolution>,
+    pub parsed: ParsedSession,
+}
+
+fn angles_deg(a: &Table2Angles) -> AnglesDeg {
+    let d = a.to_deg();
+    AnglesDeg {
+        yaw: d[0],
+        pitch: d[1],
+        roll: d[2],
+    }
+}
+
+fn fmt_matrix(m: &Matrix3<f64>, indent: &str, decimals: usize) -> String {
+    let mut s = String::new();
+    for i in 0..3 {
+        let _ = writeln!(
+            s,
+            "{indent}[ {:>w$.decimals$}  {:>w$.decimals$}  {:>w$.decimals$} ]",
+            m[(i, 0)],
+            m[(i, 1)],
+            m[(i, 2)],
+            w = decimals + 3
+        );
+    }
+    s
+}
+
+/// The paper's Table 2 (each pose's `C_g^n` and its Euler angles) and
+/// Table 3 (max, min, average, standard deviations) for `C_g^n` matrices
+/// labelled by pose. The angles follow the Table 2 rule applied to each
+/// matrix as given, so the paper's own printed matrices reproduce its
+/// printed angles and statistics. Both deviations are listed: the paper
+/// quotes the population deviation for yaw and pitch and the sample
+/// deviation for roll.
+pub fn table2_listing(poses: &[(String, Matrix3<f64>)]) -> String {
+    let matrices: Vec<Matrix3<f64>> = poses.iter().map(|p| p.1).collect();
+    let (angles, stats) = table2_statistics(&matrices);
+    let mut s = String::new();
+    let _ = writeln!(s, "Table 2: per-pose C_g^n and Euler angles (deg)");
+    let _ = writeln!(
+        s,
+        "  {:>12}  {:>10} {:>10} {:>10}  {:>10}",
+        "No.", "", "matrix", "", "angle"
+    );
+    let names = ["Yaw", "Pitch", "Roll"];
+    for ((label, m), a) in poses.iter().zip(&angles) {
+        let d = a.to_deg();
+        for i in 0..3 {
+            let _ = writeln!(
+                s,
+                "  {:>12}  {:>10.6} {:>10.6} {:>10.6}  {:>10.4} {}",
+                if i == 0 { label.as_str() } else { "" },
+                m[(i, 0)],
+                m[(i, 1)],
+                m[(i, 2)],
+                d[i],
+                names[i]
+            );
+        }
+    }
+    s.push_str(&table3_listing(&stats));
+    s
+}
+
+/// Table 3 alone: max, min, average and both standard deviations of the
+/// per-pose yaw, pitch and roll.
+pub fn table3_listing(stats: &[AngleStats; 3]) -> String {
+    let mut s = String::new();
+    let names = ["Yaw", "Pitch", "Roll"];
+    let _ = writeln!(s, "Table 3: statistics of the Euler angles (deg)");
+    let _ = writeln!(
+        s,
+        "  {:<6} {:>10} {:>10} {:>10} {:>10} {:>10}",
+        "Name", "Max", "Min", "Average", "SD(n)", "SD(n-1)"
+    );
+    for (name, st) in names.iter().zip(stats) {
+        let st = st.to_deg();
+        let _ = writeln!(
+            s,
+            "  {:<6} {:>10.4} {:>10.4} {:>10.5} {:>10.5} {:>10.5}",
+            name, st.max, st.min, st.mean, st.sd_population, st.sd_sample
+        );
+    }
+    s
+}
+
+fn paper_listing(parsed: &ParsedSession, sol: &PaperSolution) -> String {
+    let session = &parsed.session;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "Turntable axes: circles traced by o, signed by the turning sense"
+    );
+    let _ = writeln!(
+        s,
+        "  {:<12} {:<12} {:>4} {:>11} {:>8} {:>11} {:>11} {:>10}   b axis in n",
+        "phase", "station", "rows", "radius_mm", "rms_um", "ahrs_deg", "points_deg", "misalign"
+    );
+    for f in &sol.phases {
+        let a = f.axis_n;
+        let _ = writeln!(
+            s,
+            "  {:<12} {:<12} {:>4} {:>11.3} {:>8.1} {:>+11.3} {:>+11.3} {:>8.4}deg   [{:.9}, {:.9}, {:.9}]",
+            f.phase.as_str(),
+            session.stations[f.station],
+            f.rows.len(),
+            f.circle.radius * 1e3,
+            f.circle.rms * 1e6,
+            f.ahrs_turn.to_degrees(),
+            f.points_turn.to_degrees(),
+            f.misalignment.to_degrees(),
+            a.x,
+            a.y,
+            a.z
+        );
+    }
+    let _ = writeln!(
+        s,
+        "  (ahrs_deg, points_deg: the angle turned about +b axis by the AHRS and by o; misalign: mean angle\n   between the b axis and the vertical by the AHRS, which this method takes to be 0)"
+    );
+    let _ = writeln!(
+        s,
+        "\nDirection cosines (raw C_t^b, rows x_b, y_b, z_b against x_t, y_t, z_t):"
+    );
+    s.push_str(&fmt_matrix(&sol.c_t_b_raw, "  ", 9));
+    let _ = writeln!(
+        s,
+        "orthogonality residual {:.6}; nearest rotation, C_t^b:",
+        sol.orthogonality_residual
+    );
+    s.push_str(&fmt_matrix(&sol.c_t_b, "  ", 12));
+    for st in &sol.stations {
+        let name = &session.stations[st.station];
+        let _ = writeln!(
+            s,
+            "\nStation {name}: {} {}",
+            st.per_pose.len(),
+            if st.poses > 0 {
+                "poses"
+            } else {
+                "turntable rows (no pose rows)"
+            }
+        );
+        let poses: Vec<(String, Matrix3<f64>)> = st
+            .per_pose
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                (
+                    format!("{} line {}", k + 1, session.rows[p.row].line),
+                    p.c_g_n,
+                )
+            })
+            .collect();
+        if st.poses > 0 {
+            s.push_str(&table2_listing(&poses));
+        } else {
+            // Hundreds of turntable rows: their statistics, not each matrix.
+            let (_, stats) =
+                table2_statistics(&st.per_pose.iter().map(|p| p.c_g_n).collect::<Vec<_>>());
+            s.push_str(&table3_listing(&stats));
+        }
+        let _ = writeln!(
+            s,
+            "Station C_g^n: mean of the {} matrices, projected onto a rotation (orthogonality residual {:.3e}):",
+            st.per_pose.len(),
+            st.orthogonality_residual
+        );
+        s.push_str(&fmt_matrix(&st.c_g_n, "  ", 12));
+        let d = st.angles.to_deg();
+        let sg = st.sigma.map(f64::to_degrees);
+        let _ = writeln!(
+            s,
+            "  yaw {:.6} pitch {:.6} roll {:.6} deg; sigma (SD(n-1) of the per-pose angles) {:.4} {:.4} {:.4} deg",
+            d[0], d[1], d[2], sg[0], sg[1], sg[2]
+        );
+    }
+    s
+}
+
+fn joint_listing(parsed: &ParsedSession, sol: &JointSolution, threshold: f64) -> String {
+    let session = &parsed.session;
+    let mut s = String::new();
+    let n = &sol.noise;
+    let tracker: Vec<String> = n
+        .tracker
+        .iter()
+        .zip(&session.stations)
+        .map(|(t, name)| format!("{:.1} um ({name})", t * 1e6))
+        .collect();
+    let _ = writeln!(
+        s,
+        "Noise from the residuals (1 sigma): AHRS tilt {:.4} deg, heading {:.4} deg; tracker {}; {} degrees of freedom",
+        n.ahrs_tilt.to_degrees(),
+        n.ahrs_heading.to_degrees(),
+        tracker.join(", "),
+        n.redundancy
+    );
+    let _ = writeln!(
+        s,
+        "Closed-form start {:.4} deg from the solution; {} Levenberg-Marquardt iterations",
+        rotation_angle_between(&sol.start_c_t_b, &sol.c_t_b).to_degrees(),
+        sol.iterations
+    );
+    let _ = writeln!(s, "\nC_t^b (rows x_b, y_b, z_b in t):");
+    s.push_str(&fmt_matrix(&sol.c_t_b, "  ", 12));
+    let sg = sol.c_t_b_sigma.map(f64::to_degrees);
+    let _ = writeln!(
+        s,
+        "  1-sigma about x_b {:.4} deg, y_b {:.4} deg, z_b {:.4} deg",
+        sg.x, sg.y, sg.z
+    );
+    for st in &sol.stations {
+        let _ = writeln!(
+            s,
+            "\nStation {}: {} rows used, {} poses",
+            session.stations[st.station], st.rows_used, st.poses
+        );
+        let _ = writeln!(s, "  C_g^n:");
+        s.push_str(&fmt_matrix(&st.c_g_n, "  ", 12));
+        let d = st.angles.to_deg();
+        let sg = st.sigma.map(f64::to_degrees);
+        let _ = writeln!(
+            s,
+            "  yaw {:.6} +- {:.4}, pitch {:.6} +- {:.4}, roll {:.6} +- {:.4} deg (1 sigma)",
+            d[0], sg[0], d[1], sg[1], d[2], sg[2]
+        );
+        let (_, stats) =
+            table2_statistics(&st.per_pose.iter().map(|p| p.c_g_n).collect::<Vec<_>>());
+        let _ = writeln!(
+            s,
+            "  per-{} scatter of C_g^n (SD(n-1)): yaw {:.4}, pitch {:.4}, roll {:.4} deg",
+            if st.poses > 0 { "pose" } else { "row" },
+            stats[0].sd_sample.to_degrees(),
+            stats[1].sd_sample.to_degrees(),
+            stats[2].sd_sample.to_degrees()
+        );
+    }
+    if sol.outliers.is_empty() {
+        let _ = writeln!(s, "\nNo outlier rows (threshold {threshold} sigma).");
+    } else {
+        let _ = writeln!(
+            s,
+            "\nOutlier rows, left out of the fit (threshold {threshold} sigma):"
+        );
+        for line in outlier_lines(parsed, sol) {
+            let _ = writeln!(s, "  {line}");
+        }
+    }
+    s
+}
+
+fn outlier_lines(parsed: &ParsedSession, sol: &JointSolution) -> Vec<String> {
+    sol.outliers
+        .iter()
+        .map(|o| match o.kind {
+            OutlierKind::Attitude => format!(
+                "{}: attitude residual {:.3} deg ({:.1} sigma): a bumped target or a wrong AHRS reading?",
+                parsed.describe_row(o.row),
+                o.magnitude.to_degrees(),
+                o.normalized
+            ),
+            OutlierKind::PointFit => format!(
+                "{}: point fit residual {:.3} mm RMS ({:.1} sigma): a mis-measured point?",
+                parsed.describe_row(o.row),
+                o.magnitude * 1e3,
+                o.normalized
+            ),
+        })
+        .collect()
+}
+
+/// Runs the calibration and prepares every output, writing nothing.
+pub fn calibrate(args: &CalibrateArgs) -> Result<CalibrationOutput, CliError> {
+    if !(args.rigid_tolerance_mm.is_finite() && args.rigid_tolerance_mm > 0.0) {
+        return Err(CliError::Usage(format!(
+            "--rigid-tolerance-mm {} must be a positive number",
+            args.rigid_tolerance_mm
+        )));
+    }
+    if !(args.outlier_sigma.is_finite() && args.outlier_sigma > 0.0) {
+        return Err(CliError::Usage(format!(
+            "--outlier-sigma {} must be a positive number",
+            args.outlier_sigma
+        )));
+    }
+    let target = read_target(args.target.as_deref())?;
+    let text = read_text(&args.input)?;
+    let parsed = parse_session(&text, &args.input, &target, args.rigid_tolerance_mm * 1e-3)
+        .map_err(CliError::Input)?;
+    if let Err(errors) = validate(&parsed.session) {
+        let located: Vec<InputError> = errors
+            .iter()
+            .filter_map(|e| {
+                e.row()
+                    .map(|row| parsed.error_at(row, error_field(e), e.to_string()))
+            })
+            .collect();
+        if located.len() == errors.len() {
+            return Err(CliError::Input(located));
+        }
+        return Err(calibration_error(&parsed, &errors[0]));
+    }
+    calibrate_parsed(parsed, &target, args)
+}
+
+/// [`calibrate`] on an already parsed session.
+pub fn calibrate_parsed(
+    parsed: ParsedSession,
+    target: &TargetGeometry,
+    args: &CalibrateArgs,
+) -> Result<CalibrationOutput, CliError> {
+    let session = &parsed.session;
+    let mut listing = String::new();
+    let _ = writeln!(
+        listing,
+        "trackfuse calibrate: method {}, {}: {} rows, {} station(s)\n",
+        args.method.alignment_method().as_str(),
+        parsed.path.display(),
+        session.rows.len(),
+        session.stations.len()
+    );
+    let mut comments = vec![format!(
+        "# session {} ({} rows), method {}",
+        parsed.path.display(),
+        session.rows.len(),
+        args.method.alignment_method().as_str()
+    )];
+    let (body, stations, paper, joint) = match args.method {
+        Method::Paper => {
+            let sol = solve_paper(session, target).map_err(|e| calibration_error(&parsed, &e))?;
+            listing.push_str(&paper_listing(&parsed, &sol));
+            let stations = sol
+                .stations
+                .iter()
+                .map(|st| AlignmentStation {
+                    name: session.stations[st.station].clone(),
+                    c_g_n: matrix_to_rows(&st.c_g_n),
+                    euler_deg: angles_deg(&st.angles),
+                    sigma_deg: {
+                        let s = st.sigma.map(f64::to_degrees);
+                        AnglesDeg {
+                            yaw: s[0],
+                            pitch: s[1],
+                            roll: s[2],
+                        }
+                    },
+                    poses: st.poses as u32,
+                })
+                .collect();
+            let body = AlignmentBody {
+                c_t_b: matrix_to_rows(&sol.c_t_b),
+                orthogonality_residual: sol.orthogonality_residual,
+            };
+            (body, stations, Some(sol), None)
+        }
+        Method::Joint => {
+            let opts = JointOptions {
+                outlier_threshold: args.outlier_sigma,
+                ..JointOptions::default()
+            };
+            let sol =
+                solve_joint(session, target, &opts).map_err(|e| calibration_error(&parsed, &e))?;
+            listing.push_str(&joint_listing(&parsed, &sol, args.outlier_sigma));
+            for line in outlier_lines(&parsed, &sol) {
+                comments.push(format!("# outlier, left out: {line}"));
+            }
+            let stations = sol
+                .stations
+                .iter()
+                .map(|st| AlignmentStation {
+                    name: session.stations[st.station].clone(),
+                    c_g_n: matrix_to_rows(&st.c_g_n),
+                    euler_deg: angles_deg(&st.angles),
+                    sigma_deg: {
+                        let s = st.sigma.map(f64::to_degrees);
+                        AnglesDeg {
+                            yaw: s[0],
+                            pitch: s[1],
+                            roll: s[2],
+                        }
+                    },
+                    poses: st.poses as u32,
+                })
+                .collect();
+            // Estimated on SO(3) throughout: there is no raw matrix to project.
+            let body = AlignmentBody {
+                c_t_b: matrix_to_rows(&sol.c_t_b),
+                orthogonality_residual: 0.0,
+            };
+            (body, stations, None, Some(sol))
+        }
+    };
+    let alignment = AlignmentFile {
+        method: args.method.alignment_method(),
+        body,
+        stations,
+    };
+    let mut toml = comments.join("\n");
+    toml.push('\n');
+    toml.push_str(&alignment.to_toml_string());
+    let report_svg = match &args.report {
+        None => None,
+        Some(_) => Some(
+            super::calibrate_report::render(&parsed, target, paper.as_ref(), joint.as_ref())
+                .map_err(|e| CliError::Runtime(anyhow::anyhow!("drawing the report: {e}")))?,
+        ),
+    };
+    Ok(CalibrationOutput {
+        alignment,
+        toml,
+        listing,
+        report_svg,
+        paper,
+        joint,
+        parsed,
+    })
+}
+
+fn write_file(path: &Path, contents: &str) -> Result<(), CliError> {
+    std::fs::write(path, contents)
+        .map_err(|e| CliError::Runtime(anyhow::anyhow!("cannot write {}: {e}", path.display())))
+}
+
+/// `trackfuse calibrate`: reads the session, writes ALIGN.toml (and the
+/// report), prints the listing.
+pub fn run(args: &CalibrateArgs) -> Result<(), CliError> {
+    let out = calibrate(args)?;
+    write_file(&args.output, &out.toml)?;
+    if let (Some(path), Some(svg)) = (&args.report, &out.report_svg) {
+        write_file(path, svg)?;
+    }
+    print!("{}", out.listing);
+    println!("\nwrote {}", args.output.display());
+    if let Some(path) = &args.report {
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
