@@ -1,7 +1,10 @@
 //! The command line: one binary, subcommands (INTERFACES.md section 1).
 
+pub mod calibrate;
+pub mod calibrate_report;
 pub mod check_config;
 pub mod replay;
+pub mod session_sim;
 pub mod simulate;
 
 use crate::error::CliError;
@@ -24,8 +27,12 @@ pub enum Command {
     Replay(replay::ReplayArgs),
     /// Validate a config: exit 0, or print every error with line and column and exit 2.
     CheckConfig(check_config::CheckConfigArgs),
+    /// C_t^b and C_g^n from a calibration session (the paper's method or joint least squares).
+    Calibrate(calibrate::CalibrateArgs),
     /// Simulated recordings with known truth (A.csv, T.csv, truth.csv, config.toml).
     Simulate(simulate::SimulateArgs),
+    /// A simulated calibration session (SESSION.csv and its truth), to rehearse `calibrate`.
+    SimulateSession(session_sim::SessionSimArgs),
 }
 
 /// Runs the command line and returns the process exit code.
@@ -55,6 +62,8 @@ pub fn run(command: Command) -> Result<(), CliError> {
     match command {
         Command::Replay(args) => replay::run(&args),
         Command::CheckConfig(args) => check_config::run(&args),
+        Command::Calibrate(args) => calibrate::run(&args),
         Command::Simulate(args) => simulate::run(&args),
+        Command::SimulateSession(args) => session_sim::run_session_sim(&args),
     }
 }

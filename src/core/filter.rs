@@ -273,13 +273,18 @@ impl ErrorStateFilter {
     /// True when every covariance entry is finite and the diagonal is
     /// non-negative: the guard against a poisoned filter.
     pub fn is_healthy(&self) -> bool {
-        // A sum is finite only if every term is; four partial sums keep the
-        // check short on the per-sample path.
-        let mut acc = [0.0f64; 4];
-        for chunk in self.cov.as_slice().chunks(4) {
+        // A sum is finite only if every term is; eight partial sums let the
+        // compiler vectorise the check.
+        let cov = self.cov.as_slice();
+        let mut acc = [0.0f64; 8];
+        let mut chunks = cov.chunks_exact(8);
+        for chunk in &mut chunks {
             for (a, x) in acc.iter_mut().zip(chunk) {
                 *a += x;
             }
+        }
+        for (a, x) in acc.iter_mut().zip(chunks.remainder()) {
+            *a += x;
         }
         (acc.iter().sum::<f64>() + self.bias.sum() + self.tilt.sum()).is_finite()
             && (0..N).all(|i| self.cov[(i, i)] >= 0.0)
@@ -320,11 +325,11 @@ fn apply_transition_from_right(m: &mut Cov, d: f64, g: &SMatrix<f64, 3, 5>, deca
 /// `m -= a b^T` for two N x 3 matrices, column by column.
 #[inline]
 fn subtract_outer(m: &mut Cov, a: &SMatrix<f64, N, 3>, b: &SMatrix<f64, N, 3>) {
+    let a = a.as_slice();
     for (j, col) in m.as_mut_slice().chunks_exact_mut(N).enumerate() {
         for kk in 0..3 {
             let coef = b[(j, kk)];
-            let a_col = a.fixed_columns::<1>(kk);
-            for (x, ai) in col.iter_mut().zip(a_col.iter()) {
+            for (x, ai) in col.iter_mut().zip(&a[kk * N..(kk + 1) * N]) {
                 *x -= ai * coef;
             }
         }

@@ -52,9 +52,24 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
         if let Err(e) = self.advance()? {
             return Some(Err(e));
         }
-        // `advance` has checked the line is UTF-8.
-        let text = std::str::from_utf8(&self.buf[self.text.0..self.text.1]).unwrap_or_default();
+        // The one UTF-8 check of a data line.
+        let text = match std::str::from_utf8(&self.buf[self.text.0..self.text.1]) {
+            Ok(t) => t,
+            Err(e) => return Some(Err(self.utf8_error(self.text.0, e))),
+        };
         Some(Row::split(text, &self.path, self.line_no, self.columns))
+    }
+
+    fn utf8_error(&self, start: usize, e: std::str::Utf8Error) -> InputError {
+        let valid =
+            std::str::from_utf8(&self.buf[start..start + e.valid_up_to()]).unwrap_or_default();
+        let column = valid.chars().count() + 1;
+        self.error_at(
+            self.line_no,
+            column,
+            "",
+            "invalid UTF-8; expected text".to_string(),
+        )
     }
 
     /// Reads lines until a data line is in `buf` (checking the header on
@@ -101,27 +116,21 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
             } else {
                 0
             };
-            let text = match std::str::from_utf8(&self.buf[start..end]) {
-                Ok(t) => t,
-                Err(e) => {
-                    let valid = std::str::from_utf8(&self.buf[start..start + e.valid_up_to()])
-                        .unwrap_or_default();
-                    let column = valid.chars().count() + 1;
-                    return Some(Err(self.error_at(
-                        self.line_no,
-                        column,
-                        "",
-                        "invalid UTF-8; expected text".to_string(),
-                    )));
-                }
-            };
-            let trimmed = text.trim_start();
-            if trimmed.is_empty() || trimmed.starts_with('#') {
-                continue;
+            // Blank and comment lines, told apart on the bytes: data lines
+            // are checked for UTF-8 once, in `next_row`.
+            let line = &self.buf[start..end];
+            match line.iter().position(|b| !b.is_ascii_whitespace()) {
+                None => continue,
+                Some(i) if line[i] == b'#' => continue,
+                Some(_) => {}
             }
             self.text = (start, end);
             if !self.header_done {
                 self.header_done = true;
+                let text = match std::str::from_utf8(&self.buf[start..end]) {
+                    Ok(t) => t,
+                    Err(e) => return Some(Err(self.utf8_error(start, e))),
+                };
                 match self.check_header(text) {
                     Ok(()) => continue,
                     Err(e) => return Some(Err(e)),

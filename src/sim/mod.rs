@@ -3,4 +3,5 @@
 
 pub mod rng;
 pub mod scenario;
+pub mod session;
 pub mod trajectory;
