@@ -8,7 +8,7 @@ use crate::plot::{PlotDecimator, PlotPoint, write_replay_plot};
 use crate::replay::{engine_and_summary, replay};
 use anyhow::Context;
 use std::fs::File;
-use std::io::{BufReader, BufWriter};
+use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, clap::Args)]
@@ -87,7 +87,7 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
     let mut tracker = TrackerReader::new(open(&args.tracker)?, &args.tracker, None);
     let out_file = File::create(&args.output)
         .with_context(|| format!("cannot create {}", args.output.display()))?;
-    let mut out = OutputWriter::new(BufWriter::with_capacity(1 << 16, out_file))
+    let mut out = OutputWriter::new(out_file)
         .with_context(|| format!("cannot write {}", args.output.display()))?;
     let (mut engine, mut summary) = engine_and_summary(config.engine_config(), truth.is_some());
     let expected = truth.as_ref().map_or(100_000, |t| t.rows.len());

@@ -33,6 +33,9 @@ pub struct Earth {
     /// Earth rate in g: (0, w_e cos L, w_e sin L).
     pub omega_ie: Vector3<f64>,
     tan_lat: f64,
+    /// 1 / (R_M + h) and 1 / (R_N + h): the per-sample path multiplies.
+    inv_rm_h: f64,
+    inv_rn_h: f64,
 }
 
 impl Earth {
@@ -51,6 +54,8 @@ impl Earth {
             gravity: gravity_override.unwrap_or_else(|| normal_gravity(latitude, height_m)),
             omega_ie: Vector3::new(0.0, EARTH_RATE * c, EARTH_RATE * s),
             tan_lat: latitude.tan(),
+            inv_rm_h: 1.0 / (r_m + height_m),
+            inv_rn_h: 1.0 / (r_n + height_m),
         }
     }
 
@@ -58,9 +63,11 @@ impl Earth {
     /// `(-vN/(R_M+h), vE/(R_N+h), vE tanL/(R_N+h))`.
     #[inline]
     pub fn transport_rate(&self, v: &Vector3<f64>) -> Vector3<f64> {
-        let rm = self.r_m + self.height_m;
-        let rn = self.r_n + self.height_m;
-        Vector3::new(-v.y / rm, v.x / rn, v.x * self.tan_lat / rn)
+        Vector3::new(
+            -v.y * self.inv_rm_h,
+            v.x * self.inv_rn_h,
+            v.x * self.tan_lat * self.inv_rn_h,
+        )
     }
 
     /// The part of eq. 3 that is not specific force:

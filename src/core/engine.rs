@@ -234,6 +234,9 @@ impl ReportQueue {
 #[derive(Debug, Clone)]
 struct Solution {
     t: Timestamp,
+    /// Time the covariance has been propagated to (the end of the current
+    /// AHRS interval once the interval has started).
+    cov_t: Timestamp,
     nav: NavState,
     filter: ErrorStateFilter,
 }
@@ -257,6 +260,7 @@ impl Solution {
 /// The geometry of one AHRS interval `[t_k, t_k + h]`.
 struct Interval {
     t_k: Timestamp,
+    t_next: Timestamp,
     h: f64,
     force: ForcePolynomial,
     /// Lever arm in g by the measured attitude at both ends (linearly
@@ -465,6 +469,7 @@ impl Engine {
         let p_n = z - self.cfg.c_g_n * lever_g;
         self.solution = Some(Solution {
             t: t_state,
+            cov_t: t_state,
             nav: NavState {
                 p_n,
                 v_g: Vector3::zeros(),
@@ -513,6 +518,7 @@ impl Engine {
         };
         Interval {
             t_k: cur.t,
+            t_next: next.t,
             h,
             force,
             lever_k: cur.c_b_g * self.cfg.lever_arm_b,
@@ -593,10 +599,19 @@ impl Engine {
         let tau0 = s.t.secs_since(iv.t_k);
         let d = t.secs_since(s.t);
         advance(&cfg.earth, &cfg.c_g_n, &mut s.nav, &iv.force, tau0, d);
-        let f_mid = iv.force.at(tau0 + 0.5 * d);
-        s.filter
-            .propagate(d, &iv.c_b_n_next, &cfg.c_g_n, &f_mid, iv.h);
         s.t = t;
+        // The covariance moves once per AHRS interval, straight to its end:
+        // a fix inside the interval then sees the process noise of at most
+        // one interval (5 ms) early, which is far below its own effect, and
+        // the per-sample cost stays one propagation.
+        if s.cov_t < iv.t_next {
+            let tau_c = s.cov_t.secs_since(iv.t_k).max(0.0);
+            let dc = iv.t_next.secs_since(s.cov_t);
+            let f_mid = iv.force.at(tau_c + 0.5 * dc);
+            s.filter
+                .propagate(dc, &iv.c_b_n_next, &cfg.c_g_n, &f_mid, iv.h);
+            s.cov_t = iv.t_next;
+        }
     }
 
     /// Gates and applies one fix at the solution's time; returns whether

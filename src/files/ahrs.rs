@@ -6,7 +6,7 @@ use std::path::Path;
 
 use nalgebra::Vector3;
 
-use super::csv::{CsvReader, Numbers, Row, TimeOrder};
+use super::csv::{CsvReader, Row, TimeOrder};
 use crate::core::conventions::Euler;
 use crate::core::engine::AhrsSample;
 use crate::error::InputError;
@@ -79,11 +79,10 @@ impl<R: BufRead> Iterator for AhrsReader<R> {
 }
 
 /// Writes an `A.csv` (the simulator's output): the header, then one row per
-/// sample, heading in [0, 360) degrees, numbers in shortest round-trip form.
+/// sample, heading in [0, 360) degrees, angles and forces to 1e-7.
 #[derive(Debug)]
 pub struct AhrsWriter<W: Write> {
     out: BufWriter<W>,
-    num: Numbers,
 }
 
 impl<W: Write> AhrsWriter<W> {
@@ -91,18 +90,20 @@ impl<W: Write> AhrsWriter<W> {
     pub fn new(out: W) -> io::Result<Self> {
         let mut out = BufWriter::new(out);
         writeln!(out, "{}", AHRS_COLUMNS.join(","))?;
-        Ok(Self {
-            out,
-            num: Numbers::default(),
-        })
+        Ok(Self { out })
     }
 
     pub fn write(&mut self, s: &AhrsSample) -> io::Result<()> {
         let [h, p, r] = s.attitude.to_deg();
-        write!(self.out, "{}", s.t)?;
-        self.num
-            .write_fields(&mut self.out, &[h, p, r, s.f_b.x, s.f_b.y, s.f_b.z])?;
-        self.out.write_all(b"\n")
+        let f = &s.f_b;
+        // The resolution `trackfuse decode` writes device data with
+        // (INTERFACES.md section 5): 1e-7 deg and 1e-7 m/s^2, far below any
+        // AHRS's noise, and what real recordings look like.
+        writeln!(
+            self.out,
+            "{},{h:.7},{p:.7},{r:.7},{:.7},{:.7},{:.7}",
+            s.t, f.x, f.y, f.z
+        )
     }
 
     /// Flushes and returns the underlying writer.

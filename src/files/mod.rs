@@ -348,10 +348,6 @@ mod tests {
         assert_eq!(fields[4].parse::<f64>().unwrap(), 1e-9);
     }
 
-    fn close(a: f64, b: f64) -> bool {
-        (a - b).abs() <= 1e-12 * a.abs().max(1.0)
-    }
-
     fn angles_close(a: &Euler, b: &Euler) -> bool {
         (a.c_b_g() - b.c_b_g()).amax() < 1e-12
     }
@@ -371,10 +367,11 @@ mod tests {
             let bytes = w.finish().unwrap();
             let back: Vec<AhrsSample> = AhrsReader::new(Cursor::new(bytes), Path::new("A.csv")).map(|r| r.unwrap()).collect();
             prop_assert_eq!(back.len(), samples.len());
+            // Written to 1e-7 deg and 1e-7 m/s^2, the time exactly.
             for (a, b) in samples.iter().zip(&back) {
                 prop_assert_eq!(a.t, b.t);
-                prop_assert_eq!(a.f_b, b.f_b);
-                prop_assert!(angles_close(&a.attitude, &b.attitude));
+                prop_assert!((a.f_b - b.f_b).amax() <= 0.51e-7, "{} vs {}", a.f_b, b.f_b);
+                prop_assert!((a.attitude.c_b_g() - b.attitude.c_b_g()).amax() < 3e-9);
             }
         }
 
@@ -395,7 +392,8 @@ mod tests {
             for (a, b) in reports.iter().zip(&back) {
                 prop_assert_eq!(a.t, b.t);
                 match (a.position, b.position) {
-                    (Some(p), Some(q)) => prop_assert!((0..3).all(|i| close(p[i], q[i])), "{} vs {}", p, q),
+                    // Written to 0.1 um.
+                    (Some(p), Some(q)) => prop_assert!((p - q).amax() <= 0.51e-7, "{} vs {}", p, q),
                     (None, None) => {}
                     other => prop_assert!(false, "{:?}", other),
                 }
@@ -490,7 +488,7 @@ mod tests {
         .unwrap();
         assert_eq!(
             text(w.finish().unwrap()),
-            format!("{T_HEADER}1.5,,,,lost\n2.0,1000.0,-500.0,12500.0,ok\n")
+            format!("{T_HEADER}1.5,,,,lost\n2.0,1000.0000,-500.0000,12500.0000,ok\n")
         );
     }
 }

@@ -19,23 +19,27 @@ pub const OUTPUT_COLUMNS: [&str; 9] = [
 pub struct OutputWriter<W: Write> {
     out: BufWriter<W>,
     num: Numbers,
+    line: Line,
 }
 
 impl<W: Write> OutputWriter<W> {
     /// Writes the header to `out`.
     pub fn new(out: W) -> io::Result<Self> {
-        let mut out = BufWriter::new(out);
+        // 64 KiB: a replay writes about 160 bytes per AHRS sample.
+        let mut out = BufWriter::with_capacity(1 << 16, out);
         writeln!(out, "{}", OUTPUT_COLUMNS.join(","))?;
         Ok(Self {
             out,
             num: Numbers::default(),
+            line: Line::default(),
         })
     }
 
     pub fn write(&mut self, s: &FusedState) -> io::Result<()> {
         // The row is assembled on the stack and written once: many tiny
         // writes into the BufWriter cost more than the formatting.
-        let mut line = Line::default();
+        let line = &mut self.line;
+        line.len = 0;
         let mut t = [0u8; 32];
         let n = s.t.format_into(&mut t);
         line.push(&t[..n]);
@@ -64,7 +68,8 @@ impl<W: Write> OutputWriter<W> {
     }
 }
 
-/// A fixed stack buffer for one output row: 9 fields of at most 25 bytes.
+/// A fixed buffer for one output row: 9 fields of at most 25 bytes.
+#[derive(Debug)]
 struct Line {
     buf: [u8; 320],
     len: usize,

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use nalgebra::Vector3;
 
-use super::csv::{CsvReader, Numbers, Row, TimeOrder, show};
+use super::csv::{CsvReader, Row, TimeOrder, show};
 use crate::core::engine::TrackerReport;
 use crate::error::InputError;
 
@@ -106,7 +106,6 @@ impl<R: BufRead> Iterator for TrackerReader<R> {
 #[derive(Debug)]
 pub struct TrackerWriter<W: Write> {
     out: BufWriter<W>,
-    num: Numbers,
 }
 
 impl<W: Write> TrackerWriter<W> {
@@ -114,22 +113,20 @@ impl<W: Write> TrackerWriter<W> {
     pub fn new(out: W) -> io::Result<Self> {
         let mut out = BufWriter::new(out);
         writeln!(out, "{}", TRACKER_COLUMNS.join(","))?;
-        Ok(Self {
-            out,
-            num: Numbers::default(),
-        })
+        Ok(Self { out })
     }
 
     pub fn write(&mut self, r: &TrackerReport) -> io::Result<()> {
         write!(self.out, "{}", r.t)?;
         match r.position {
-            Some(p) => {
-                self.num.write_fields(
-                    &mut self.out,
-                    &[p.x * MM_PER_M, p.y * MM_PER_M, p.z * MM_PER_M],
-                )?;
-                self.out.write_all(b",ok\n")
-            }
+            // 0.1 um: below a laser tracker's resolution.
+            Some(p) => writeln!(
+                self.out,
+                ",{:.4},{:.4},{:.4},ok",
+                p.x * MM_PER_M,
+                p.y * MM_PER_M,
+                p.z * MM_PER_M
+            ),
             None => self.out.write_all(b",,,,lost\n"),
         }
     }
