@@ -18,8 +18,14 @@ pub(crate) struct CsvReader<R, const N: usize> {
     input: R,
     path: PathBuf,
     columns: &'static [&'static str; N],
+    /// Lines that are not whole in the reader's buffer are copied here.
     buf: Vec<u8>,
-    /// Byte range of the current line's text in `buf` (no line ending).
+    /// Whether the current line is read in place, in the reader's own
+    /// buffer (the common case: no copy), rather than in `buf`.
+    in_place: bool,
+    /// Bytes of the reader's buffer to consume before the next line.
+    pending_consume: usize,
+    /// Byte range of the current line's text (no line ending).
     text: (usize, usize),
     line_no: usize,
     header_done: bool,
@@ -34,6 +40,8 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
             path: path.to_path_buf(),
             columns,
             buf: Vec::with_capacity(256),
+            in_place: false,
+            pending_consume: 0,
             text: (0, 0),
             line_no: 0,
             header_done: false,
@@ -52,23 +60,41 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
         if let Err(e) = self.advance()? {
             return Some(Err(e));
         }
+        let (start, end) = self.text;
+        let bytes = if self.in_place {
+            // Still buffered and not consumed: no I/O happens here, and
+            // `advance` has just had this very buffer.
+            if let Err(e) = self.input.fill_buf() {
+                return Some(Err(self.read_error(e)));
+            }
+            self.input.fill_buf().map_or(&[][..], |b| &b[start..end])
+        } else {
+            &self.buf[start..end]
+        };
         // The one UTF-8 check of a data line.
-        let text = match std::str::from_utf8(&self.buf[self.text.0..self.text.1]) {
+        let text = match std::str::from_utf8(bytes) {
             Ok(t) => t,
-            Err(e) => return Some(Err(self.utf8_error(self.text.0, e))),
+            Err(e) => {
+                let column = utf8_error_column(bytes, &e);
+                return Some(Err(error_at(
+                    &self.path,
+                    self.line_no,
+                    column,
+                    "",
+                    UTF8_MESSAGE.to_string(),
+                )));
+            }
         };
         Some(Row::split(text, &self.path, self.line_no, self.columns))
     }
 
-    fn utf8_error(&self, start: usize, e: std::str::Utf8Error) -> InputError {
-        let valid =
-            std::str::from_utf8(&self.buf[start..start + e.valid_up_to()]).unwrap_or_default();
-        let column = valid.chars().count() + 1;
+    fn read_error(&mut self, e: io::Error) -> InputError {
+        self.done = true;
         self.error_at(
-            self.line_no,
-            column,
+            self.line_no + 1,
+            1,
             "",
-            "invalid UTF-8; expected text".to_string(),
+            format!("cannot read the file: {e}"),
         )
     }
 
@@ -76,49 +102,70 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
     /// the way), an error, or the end.
     fn advance(&mut self) -> Option<Result<(), InputError>> {
         loop {
+            if self.pending_consume > 0 {
+                self.input.consume(self.pending_consume);
+                self.pending_consume = 0;
+            }
             if self.done {
                 return None;
             }
-            self.buf.clear();
-            match self.input.read_until(b'\n', &mut self.buf) {
-                Ok(0) => {
-                    self.done = true;
-                    if !self.header_done {
-                        self.header_done = true;
-                        let message =
-                            format!("no header line; expected `{}`", self.columns.join(","));
-                        return Some(Err(self.error_at(1, 1, "", message)));
+            // A line that is whole in the reader's buffer is used in place;
+            // one that is split across a refill (or has no line end) is
+            // copied into `buf`.
+            let whole = match self.input.fill_buf() {
+                Ok(avail) => avail.iter().position(|&b| b == b'\n').map(|i| i + 1),
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) => return Some(Err(self.read_error(e))),
+            };
+            let len = match whole {
+                Some(n) => {
+                    self.in_place = true;
+                    self.pending_consume = n;
+                    n
+                }
+                None => {
+                    self.in_place = false;
+                    self.buf.clear();
+                    match self.input.read_until(b'\n', &mut self.buf) {
+                        Ok(n) => n,
+                        Err(e) => return Some(Err(self.read_error(e))),
                     }
-                    return None;
                 }
-                Ok(_) => {}
-                Err(e) => {
-                    self.done = true;
-                    return Some(Err(self.error_at(
-                        self.line_no + 1,
-                        1,
-                        "",
-                        format!("cannot read the file: {e}"),
-                    )));
+            };
+            if len == 0 {
+                self.done = true;
+                if !self.header_done {
+                    self.header_done = true;
+                    let message = format!("no header line; expected `{}`", self.columns.join(","));
+                    return Some(Err(self.error_at(1, 1, "", message)));
                 }
+                return None;
             }
             self.line_no += 1;
-            let mut end = self.buf.len();
-            if end > 0 && self.buf[end - 1] == b'\n' {
+            let bytes: &[u8] = if self.in_place {
+                match self.input.fill_buf() {
+                    Ok(b) => &b[..len],
+                    Err(e) => return Some(Err(self.read_error(e))),
+                }
+            } else {
+                &self.buf[..len]
+            };
+            let mut end = len;
+            if end > 0 && bytes[end - 1] == b'\n' {
                 end -= 1;
             }
-            if end > 0 && self.buf[end - 1] == b'\r' {
+            if end > 0 && bytes[end - 1] == b'\r' {
                 end -= 1;
             }
             // A UTF-8 byte order mark (spreadsheets write one) on line 1.
-            let start = if self.line_no == 1 && self.buf[..end].starts_with(b"\xEF\xBB\xBF") {
+            let start = if self.line_no == 1 && bytes[..end].starts_with(b"\xEF\xBB\xBF") {
                 3
             } else {
                 0
             };
             // Blank and comment lines, told apart on the bytes: data lines
             // are checked for UTF-8 once, in `next_row`.
-            let line = &self.buf[start..end];
+            let line = &bytes[start..end];
             match line.iter().position(|b| !b.is_ascii_whitespace()) {
                 None => continue,
                 Some(i) if line[i] == b'#' => continue,
@@ -127,11 +174,20 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
             self.text = (start, end);
             if !self.header_done {
                 self.header_done = true;
-                let text = match std::str::from_utf8(&self.buf[start..end]) {
-                    Ok(t) => t,
-                    Err(e) => return Some(Err(self.utf8_error(start, e))),
+                let result = match std::str::from_utf8(line) {
+                    Ok(text) => check_header(text, self.columns, &self.path, self.line_no),
+                    Err(e) => {
+                        let column = utf8_error_column(line, &e);
+                        Err(error_at(
+                            &self.path,
+                            self.line_no,
+                            column,
+                            "",
+                            UTF8_MESSAGE.to_string(),
+                        ))
+                    }
                 };
-                match self.check_header(text) {
+                match result {
                     Ok(()) => continue,
                     Err(e) => return Some(Err(e)),
                 }
@@ -140,43 +196,65 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
         }
     }
 
-    fn check_header(&self, text: &str) -> Result<(), InputError> {
-        let expected = self.columns.join(",");
-        let mut pos = 0;
-        let mut count = 0;
-        for (i, part) in text.split(',').enumerate() {
-            let name = part.trim();
-            let want = self.columns.get(i).copied();
-            if want != Some(name) {
-                let column = char_column(text, pos + leading_space(part));
-                let message = if i == 0 && looks_numeric(name) {
-                    format!("no header line; expected `{expected}` before the first row")
-                } else if let Some(want) = want {
-                    format!(
-                        "header column {} is {name:?}; expected {want:?} (the header is `{expected}`)",
-                        i + 1
-                    )
-                } else {
-                    format!("header has more than {N} columns; expected `{expected}`")
-                };
-                return Err(self.error_at(self.line_no, column, "header", message));
-            }
-            pos += part.len() + 1;
-            count += 1;
-        }
-        if count < N {
-            let message = format!("header has {count} columns, {N} expected: `{expected}`");
-            return Err(self.error_at(self.line_no, text.chars().count() + 1, "header", message));
-        }
-        Ok(())
-    }
-
     fn error_at(&self, line: usize, column: usize, field: &str, message: String) -> InputError {
-        InputError {
-            location: Location::new(&self.path, line, column),
-            field: field.to_string(),
-            message,
+        error_at(&self.path, line, column, field, message)
+    }
+}
+
+fn check_header<const N: usize>(
+    text: &str,
+    columns: &[&str; N],
+    path: &Path,
+    line_no: usize,
+) -> Result<(), InputError> {
+    let expected = columns.join(",");
+    let mut pos = 0;
+    let mut count = 0;
+    for (i, part) in text.split(',').enumerate() {
+        let name = part.trim();
+        let want = columns.get(i).copied();
+        if want != Some(name) {
+            let column = char_column(text, pos + leading_space(part));
+            let message = if i == 0 && looks_numeric(name) {
+                format!("no header line; expected `{expected}` before the first row")
+            } else if let Some(want) = want {
+                format!(
+                    "header column {} is {name:?}; expected {want:?} (the header is `{expected}`)",
+                    i + 1
+                )
+            } else {
+                format!("header has more than {N} columns; expected `{expected}`")
+            };
+            return Err(error_at(path, line_no, column, "header", message));
         }
+        pos += part.len() + 1;
+        count += 1;
+    }
+    if count < N {
+        let message = format!("header has {count} columns, {N} expected: `{expected}`");
+        return Err(error_at(
+            path,
+            line_no,
+            text.chars().count() + 1,
+            "header",
+            message,
+        ));
+    }
+    Ok(())
+}
+
+const UTF8_MESSAGE: &str = "invalid UTF-8; expected text";
+
+/// 1-based character column of the first invalid byte.
+fn utf8_error_column(bytes: &[u8], e: &std::str::Utf8Error) -> usize {
+    std::str::from_utf8(&bytes[..e.valid_up_to()]).map_or(1, |v| v.chars().count() + 1)
+}
+
+fn error_at(path: &Path, line: usize, column: usize, field: &str, message: String) -> InputError {
+    InputError {
+        location: Location::new(path, line, column),
+        field: field.to_string(),
+        message,
     }
 }
 

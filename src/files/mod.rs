@@ -352,6 +352,30 @@ mod tests {
         (a.c_b_g() - b.c_b_g()).amax() < 1e-12
     }
 
+    /// Lines whole in the reader's buffer are read in place, the others
+    /// copied: both paths must give the same rows, whatever the buffer size,
+    /// including a last line without a line end.
+    #[test]
+    fn reading_does_not_depend_on_the_buffer_size() {
+        let mut text = String::from("# comment\r\nt_s,heading_deg,pitch_deg,roll_deg,f_x,f_y,f_z\n");
+        for k in 0..40 {
+            text.push_str(&format!("{}.{:03},{},0.5,-0.25,0.01,-0.02,9.80665\n", k / 10, (k % 10) * 100, k));
+            if k % 7 == 0 {
+                text.push_str("   \n# note\n");
+            }
+        }
+        text.push_str("4.5,1,2,3,4,5,6");
+        let read = |cap: usize| -> Vec<AhrsSample> {
+            let r = std::io::BufReader::with_capacity(cap, Cursor::new(text.as_bytes().to_vec()));
+            AhrsReader::new(r, Path::new("A.csv")).map(|x| x.unwrap()).collect()
+        };
+        let reference = read(1 << 16);
+        assert_eq!(reference.len(), 41);
+        for cap in [1, 7, 16, 33, 64, 100] {
+            assert_eq!(read(cap), reference, "buffer of {cap} bytes");
+        }
+    }
+
     proptest! {
         #[test]
         fn ahrs_round_trip(rows in prop::collection::vec((1u64..10_000_000_000, -720.0f64..720.0, -89.0f64..89.0, -180.0f64..180.0, prop::array::uniform3(-100.0f64..100.0)), 0..20)) {
