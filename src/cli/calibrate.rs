@@ -892,9 +892,7 @@ pub fn calibrate_parsed(
         body,
         stations,
     };
-    let mut toml = comments.join("\n");
-    toml.push('\n');
-    toml.push_str(&alignment.to_toml_string());
+    let toml = with_comments(&alignment.to_toml_string(), &comments);
     let report_svg = match &args.report {
         None => None,
         Some(_) => Some(
@@ -913,6 +911,35 @@ pub fn calibrate_parsed(
     })
 }
 
+/// ALIGN.toml: the alignment file's own header comment (its first line)
+/// first, then `comments` (the session, the outliers left out), then the
+/// rest. Control characters (a newline in a file name, a carriage return
+/// in a station name) would end a comment line or make it invalid TOML, so
+/// they are written as `?`.
+fn with_comments(document: &str, comments: &[String]) -> String {
+    let (head, rest) = match document.split_once('\n') {
+        Some((head, rest)) if head.starts_with('#') => (Some(head), rest),
+        _ => (None, document),
+    };
+    let mut out = String::with_capacity(document.len() + 80 * (comments.len() + 1));
+    if let Some(head) = head {
+        out.push_str(head);
+        out.push('\n');
+    }
+    for c in comments {
+        out.extend(c.chars().map(|ch| {
+            if ch.is_control() && ch != '\t' {
+                '?'
+            } else {
+                ch
+            }
+        }));
+        out.push('\n');
+    }
+    out.push_str(rest);
+    out
+}
+
 fn write_file(path: &Path, contents: &str) -> Result<(), CliError> {
     std::fs::write(path, contents)
         .map_err(|e| CliError::Runtime(anyhow::anyhow!("cannot write {}: {e}", path.display())))
@@ -926,10 +953,22 @@ pub fn run(args: &CalibrateArgs) -> Result<(), CliError> {
     if let (Some(path), Some(svg)) = (&args.report, &out.report_svg) {
         write_file(path, svg)?;
     }
-    print!("{}", out.listing);
-    println!("\nwrote {}", args.output.display());
+    let mut listing = out.listing;
+    let _ = writeln!(listing, "\nwrote {}", args.output.display());
     if let Some(path) = &args.report {
-        println!("wrote {}", path.display());
+        let _ = writeln!(listing, "wrote {}", path.display());
     }
-    Ok(())
+    // The files are written; a reader that stops early (`| head`) is not a
+    // failure, and must not make `print!` panic.
+    use std::io::Write as _;
+    let mut stdout = std::io::stdout().lock();
+    match stdout
+        .write_all(listing.as_bytes())
+        .and_then(|()| stdout.flush())
+    {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(CliError::Runtime(
+            anyhow::anyhow!("cannot write the listing to stdout: {e}"),
+        )),
+        _ => Ok(()),
+    }
 }

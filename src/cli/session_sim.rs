@@ -131,11 +131,17 @@ pub fn simulate(args: &SessionSimArgs) -> Result<SimulatedSession, CliError> {
 
 /// Writes SESSION.csv and the truth TOML.
 pub fn run_session_sim(args: &SessionSimArgs) -> Result<(), CliError> {
-    let sim = simulate(args)?;
     let truth = args
         .truth
         .clone()
         .unwrap_or_else(|| args.session.with_extension("truth.toml"));
+    if truth == args.session {
+        return Err(CliError::Usage(format!(
+            "--truth {} is the session file; the truth would overwrite the session",
+            truth.display()
+        )));
+    }
+    let sim = simulate(args)?;
     let write = |path: &PathBuf, text: &str| {
         std::fs::write(path, text)
             .map_err(|e| CliError::Runtime(anyhow::anyhow!("cannot write {}: {e}", path.display())))
