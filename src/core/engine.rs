@@ -125,7 +125,9 @@ pub struct FusedState {
 impl FusedState {
     /// Horizontal 1-sigma uncertainty, OUT.csv's `sigma_m`.
     pub fn sigma_horizontal(&self) -> f64 {
-        self.sigma.x.hypot(self.sigma.y)
+        // Not hypot: the libm call costs more than the rest of the row,
+        // and sigmas never come near overflow.
+        (self.sigma.x * self.sigma.x + self.sigma.y * self.sigma.y).sqrt()
     }
 
     /// Attitude of b in n as a Hamilton unit quaternion (rotates b into n).

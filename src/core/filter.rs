@@ -131,10 +131,12 @@ impl ErrorStateFilter {
         }
         let decay = decay_factor(d / self.noise.tilt_time);
         let g = self.transition_block(d, c_b_n, c_g_n, f_g);
-        // P <- Phi P Phi^T in two passes over nalgebra's column-major
-        // storage: A = Phi P applies Phi to every column, A Phi^T combines
-        // whole columns. Both only touch contiguous memory.
-        apply_transition_to_columns(&mut self.cov, d, &g, decay);
+        // P <- Phi P Phi^T. For a symmetric P, Phi P = (P Phi^T)^T, so both
+        // halves are the same pass, A Phi^T, which only combines whole
+        // columns of nalgebra's column-major storage (contiguous,
+        // vectorisable), with a transpose between them.
+        apply_transition_from_right(&mut self.cov, d, &g, decay);
+        self.cov.transpose_mut();
         apply_transition_from_right(&mut self.cov, d, &g, decay);
         let next = &mut self.cov;
         // Process noise.
@@ -291,7 +293,7 @@ impl ErrorStateFilter {
     }
 }
 
-/// Replaces `m` by `m Phi^T` (see [`apply_transition_to_columns`]): column
+/// Replaces `m` by `m Phi^T`, `Phi = I + E` with E's blocks: column
 /// `p_i` gains `d` times column `v_i`, column `v_i` gains the bias and tilt
 /// columns weighted by row `i` of `g`, and the tilt columns decay.
 #[inline]
@@ -344,28 +346,6 @@ fn decay_factor(x: f64) -> f64 {
         1.0 - x * (1.0 - x * (0.5 - x / 6.0))
     } else {
         (-x).exp()
-    }
-}
-
-/// Replaces every column `c` of `m` by `Phi c`, with `Phi = I + E`: `d`
-/// from velocity into position, `g` from bias and tilt into velocity, and
-/// `decay` on the tilt. Each block is read before it is overwritten.
-#[inline]
-fn apply_transition_to_columns(m: &mut Cov, d: f64, g: &SMatrix<f64, 3, 5>, decay: f64) {
-    let g: [[f64; 5]; 3] = std::array::from_fn(|i| std::array::from_fn(|k| g[(i, k)]));
-    for col in m.as_mut_slice().chunks_exact_mut(N) {
-        let v = [col[V], col[V + 1], col[V + 2]];
-        let bp = [col[B], col[B + 1], col[B + 2], col[PSI], col[PSI + 1]];
-        for i in 0..3 {
-            col[P + i] += d * v[i];
-            col[V + i] += g[i][0] * bp[0]
-                + g[i][1] * bp[1]
-                + g[i][2] * bp[2]
-                + g[i][3] * bp[3]
-                + g[i][4] * bp[4];
-        }
-        col[PSI] *= decay;
-        col[PSI + 1] *= decay;
     }
 }
 

@@ -113,57 +113,71 @@ impl fmt::Display for TimeParseError {
 /// digits beyond the ninth decimal rounded half away from zero.
 pub fn parse_seconds(text: &str) -> Result<Timestamp, TimeParseError> {
     let s = text.trim();
-    if s.is_empty() {
+    let b = s.as_bytes();
+    if b.is_empty() {
         return Err(TimeParseError::Empty);
     }
-    if s.bytes().any(|b| b == b'e' || b == b'E') {
-        // Rare in practice; go through f64, still rejecting NaN and inf.
-        let v: f64 = s.parse().map_err(|_| TimeParseError::NotDecimal)?;
-        if !v.is_finite() {
-            return Err(TimeParseError::NotDecimal);
-        }
-        if v.abs() > 9.2e9 {
-            return Err(TimeParseError::OutOfRange);
-        }
-        return Ok(Timestamp::from_secs_f64(v));
-    }
-    let (neg, body) = match s.as_bytes()[0] {
-        b'-' => (true, &s[1..]),
-        b'+' => (false, &s[1..]),
-        _ => (false, s),
+    // One pass over the bytes: sign, integer digits, fraction digits.
+    let (neg, mut i) = match b[0] {
+        b'-' => (true, 1),
+        b'+' => (false, 1),
+        _ => (false, 0),
     };
-    let (int_part, frac_part) = match body.find('.') {
-        Some(i) => (&body[..i], &body[i + 1..]),
-        None => (body, ""),
-    };
-    if int_part.is_empty() && frac_part.is_empty() {
-        return Err(TimeParseError::NotDecimal);
-    }
-    if !int_part.bytes().all(|b| b.is_ascii_digit())
-        || !frac_part.bytes().all(|b| b.is_ascii_digit())
-    {
-        return Err(TimeParseError::NotDecimal);
-    }
     let mut secs: i64 = 0;
-    for b in int_part.bytes() {
+    let int_start = i;
+    while i < b.len() && b[i].is_ascii_digit() {
         secs = secs
             .checked_mul(10)
-            .and_then(|x| x.checked_add((b - b'0') as i64))
+            .and_then(|x| x.checked_add((b[i] - b'0') as i64))
             .ok_or(TimeParseError::OutOfRange)?;
+        i += 1;
     }
+    let int_digits = i - int_start;
     let mut frac: i64 = 0;
-    let fb = frac_part.as_bytes();
-    for i in 0..9 {
-        frac = frac * 10 + fb.get(i).map_or(0, |b| (b - b'0') as i64);
+    let mut frac_digits = 0;
+    if i < b.len() && b[i] == b'.' {
+        i += 1;
+        while i < b.len() && b[i].is_ascii_digit() {
+            if frac_digits < 9 {
+                frac = frac * 10 + (b[i] - b'0') as i64;
+            } else if frac_digits == 9 && b[i] >= b'5' {
+                // Digits beyond the nanosecond round half away from zero.
+                frac += 1;
+            }
+            frac_digits += 1;
+            i += 1;
+        }
     }
-    if fb.len() > 9 && fb[9] >= b'5' {
-        frac += 1;
+    if i < b.len() {
+        if b[i] == b'e' || b[i] == b'E' {
+            return parse_seconds_via_f64(s);
+        }
+        return Err(TimeParseError::NotDecimal);
+    }
+    if int_digits == 0 && frac_digits == 0 {
+        return Err(TimeParseError::NotDecimal);
+    }
+    for _ in frac_digits.min(9)..9 {
+        frac *= 10;
     }
     let ns = secs
         .checked_mul(1_000_000_000)
         .and_then(|x| x.checked_add(frac))
         .ok_or(TimeParseError::OutOfRange)?;
     Ok(Timestamp(if neg { -ns } else { ns }))
+}
+
+/// Exponent notation is rare in practice: it goes through f64, still
+/// rejecting NaN, infinities and times beyond the range.
+fn parse_seconds_via_f64(s: &str) -> Result<Timestamp, TimeParseError> {
+    let v: f64 = s.parse().map_err(|_| TimeParseError::NotDecimal)?;
+    if !v.is_finite() {
+        return Err(TimeParseError::NotDecimal);
+    }
+    if v.abs() > 9.2e9 {
+        return Err(TimeParseError::OutOfRange);
+    }
+    Ok(Timestamp::from_secs_f64(v))
 }
 
 #[cfg(test)]
@@ -183,6 +197,9 @@ mod tests {
         assert_eq!(parse_seconds(".25").unwrap().0, 250_000_000);
         assert_eq!(parse_seconds("1.0000000005").unwrap().0, 1_000_000_001);
         assert_eq!(parse_seconds("1e-3").unwrap().0, 1_000_000);
+        assert_eq!(parse_seconds("+2.").unwrap().0, 2_000_000_000);
+        assert_eq!(parse_seconds("0.9999999995").unwrap().0, 1_000_000_000);
+        assert_eq!(parse_seconds("-0.0000000015").unwrap().0, -2);
     }
 
     #[test]

@@ -113,7 +113,7 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
             // one that is split across a refill (or has no line end) is
             // copied into `buf`.
             let whole = match self.input.fill_buf() {
-                Ok(avail) => avail.iter().position(|&b| b == b'\n').map(|i| i + 1),
+                Ok(avail) => memchr::memchr(b'\n', avail).map(|i| i + 1),
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
                 Err(e) => return Some(Err(self.read_error(e))),
             };
@@ -322,10 +322,7 @@ impl<'a, const N: usize> Row<'a, N> {
             if from > bytes.len() {
                 return None;
             }
-            let end = bytes[from..]
-                .iter()
-                .position(|&b| b == b',')
-                .map_or(bytes.len(), |i| from + i);
+            let end = memchr::memchr(b',', &bytes[from..]).map_or(bytes.len(), |i| from + i);
             let piece = &line[from..end];
             from = end + 1;
             Some(piece)
@@ -333,7 +330,9 @@ impl<'a, const N: usize> Row<'a, N> {
         for part in pieces {
             let lead = leading_space(part);
             if count < N {
-                fields[count] = part.trim();
+                // ASCII blanks only: cheaper than the Unicode trim, and a
+                // number never ends in other white space.
+                fields[count] = part.trim_ascii();
                 starts[count] = pos + lead;
             } else if extra_at.is_none() {
                 extra_at = Some(pos + lead);

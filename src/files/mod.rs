@@ -357,9 +357,15 @@ mod tests {
     /// including a last line without a line end.
     #[test]
     fn reading_does_not_depend_on_the_buffer_size() {
-        let mut text = String::from("# comment\r\nt_s,heading_deg,pitch_deg,roll_deg,f_x,f_y,f_z\n");
+        let mut text =
+            String::from("# comment\r\nt_s,heading_deg,pitch_deg,roll_deg,f_x,f_y,f_z\n");
         for k in 0..40 {
-            text.push_str(&format!("{}.{:03},{},0.5,-0.25,0.01,-0.02,9.80665\n", k / 10, (k % 10) * 100, k));
+            text.push_str(&format!(
+                "{}.{:03},{},0.5,-0.25,0.01,-0.02,9.80665\n",
+                k / 10,
+                (k % 10) * 100,
+                k
+            ));
             if k % 7 == 0 {
                 text.push_str("   \n# note\n");
             }
@@ -367,7 +373,9 @@ mod tests {
         text.push_str("4.5,1,2,3,4,5,6");
         let read = |cap: usize| -> Vec<AhrsSample> {
             let r = std::io::BufReader::with_capacity(cap, Cursor::new(text.as_bytes().to_vec()));
-            AhrsReader::new(r, Path::new("A.csv")).map(|x| x.unwrap()).collect()
+            AhrsReader::new(r, Path::new("A.csv"))
+                .map(|x| x.unwrap())
+                .collect()
         };
         let reference = read(1 << 16);
         assert_eq!(reference.len(), 41);
