@@ -11,5 +11,6 @@ pub mod error;
 pub mod files;
 pub mod fusion_run;
 pub mod plot;
+pub mod protocol;
 pub mod replay;
 pub mod sim;

@@ -1,0 +1,4 @@
+//! Device and wire protocols: pure decoders and encoders, bytes to samples
+//! and back. No I/O, no clocks, no allocation per frame; every decoder is a
+//! state machine fed with byte slices that counts what it skips and never
+//! panics (see the property tests and `fuzz/`).
