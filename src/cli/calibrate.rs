@@ -959,16 +959,6 @@ pub fn run(args: &CalibrateArgs) -> Result<(), CliError> {
         let _ = writeln!(listing, "wrote {}", path.display());
     }
     // The files are written; a reader that stops early (`| head`) is not a
-    // failure, and must not make `print!` panic.
-    use std::io::Write as _;
-    let mut stdout = std::io::stdout().lock();
-    match stdout
-        .write_all(listing.as_bytes())
-        .and_then(|()| stdout.flush())
-    {
-        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(CliError::Runtime(
-            anyhow::anyhow!("cannot write the listing to stdout: {e}"),
-        )),
-        _ => Ok(()),
-    }
+    // failure.
+    super::print_stdout(&listing)
 }

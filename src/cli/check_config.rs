@@ -11,6 +11,5 @@ pub struct CheckConfigArgs {
 
 pub fn run(args: &CheckConfigArgs) -> Result<(), CliError> {
     crate::config::load(&args.file).map_err(CliError::Input)?;
-    println!("{}: ok", args.file.display());
-    Ok(())
+    super::print_stdout(&format!("{}: ok\n", args.file.display()))
 }

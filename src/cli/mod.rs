@@ -67,3 +67,20 @@ pub fn run(command: Command) -> Result<(), CliError> {
         Command::SimulateSession(args) => session_sim::run_session_sim(&args),
     }
 }
+
+/// Prints to stdout without panicking when the reader has gone away
+/// (`trackfuse replay ... | head`): a closed pipe is not a failure of the
+/// command, any other write error is.
+pub fn print_stdout(text: &str) -> Result<(), CliError> {
+    use std::io::Write as _;
+    let mut stdout = std::io::stdout().lock();
+    match stdout
+        .write_all(text.as_bytes())
+        .and_then(|()| stdout.flush())
+    {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(CliError::Runtime(
+            anyhow::anyhow!("cannot write to stdout: {e}"),
+        )),
+        _ => Ok(()),
+    }
+}

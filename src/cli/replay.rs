@@ -127,13 +127,12 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
         write_replay_plot(path, &title, &p.points)
             .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()))?;
     }
-    if !args.quiet {
-        print!("{summary}");
-        println!(
-            "wrote {} in {:.2} s",
-            args.output.display(),
-            started.elapsed().as_secs_f64()
-        );
+    if args.quiet {
+        return Ok(());
     }
-    Ok(())
+    super::print_stdout(&format!(
+        "{summary}wrote {} in {:.2} s\n",
+        args.output.display(),
+        started.elapsed().as_secs_f64()
+    ))
 }

@@ -148,11 +148,10 @@ pub fn run_session_sim(args: &SessionSimArgs) -> Result<(), CliError> {
     };
     write(&args.session, &sim.to_csv())?;
     write(&truth, &sim.truth_toml())?;
-    println!(
-        "wrote {} ({} rows) and {}",
+    super::print_stdout(&format!(
+        "wrote {} ({} rows) and {}\n",
         args.session.display(),
         sim.rows.len(),
         truth.display()
-    );
-    Ok(())
+    ))
 }

@@ -27,10 +27,11 @@ pub struct SimulateArgs {
 
 pub fn run(args: &SimulateArgs) -> Result<(), CliError> {
     if args.list {
-        for (name, about) in SCENARIOS {
-            println!("{name:10} {about}");
-        }
-        return Ok(());
+        let list: String = SCENARIOS
+            .iter()
+            .map(|(name, about)| format!("{name:10} {about}\n"))
+            .collect();
+        return super::print_stdout(&list);
     }
     let (Some(name), Some(out)) = (&args.scenario, &args.out) else {
         return Err(CliError::Usage("--scenario and --out are required".into()));
@@ -43,18 +44,15 @@ pub fn run(args: &SimulateArgs) -> Result<(), CliError> {
         ))
     })?;
     write_scenario(&scenario, out)?;
-    println!(
-        "wrote {} ({} s of scenario {:?}, seed {}): A.csv, T.csv, truth.csv, config.toml",
+    super::print_stdout(&format!(
+        "wrote {0} ({1} s of scenario {2:?}, seed {3}): A.csv, T.csv, truth.csv, config.toml\n\
+         replay it: trackfuse replay --config {0}/config.toml --ahrs {0}/A.csv --tracker {0}/T.csv \
+         --truth {0}/truth.csv --output {0}/OUT.csv --plot {0}/plot.svg\n",
         out.display(),
         scenario.duration_s,
         scenario.name,
         scenario.seed
-    );
-    println!(
-        "replay it: trackfuse replay --config {0}/config.toml --ahrs {0}/A.csv --tracker {0}/T.csv --truth {0}/truth.csv --output {0}/OUT.csv --plot {0}/plot.svg",
-        out.display()
-    );
-    Ok(())
+    ))
 }
 
 /// A file that starts with a `#` provenance line (the readers skip it).
