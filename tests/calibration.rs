@@ -11,6 +11,7 @@ use trackfuse::core::calibration::joint::{JointOptions, OutlierKind, solve_joint
 use trackfuse::core::calibration::paper::solve_paper;
 use trackfuse::core::calibration::stats::{quantile, wrap_pi};
 use trackfuse::core::calibration::{Phase, Session, so3};
+use trackfuse::core::conventions::PAPER_TABLE2;
 use trackfuse::core::conventions::{Table2Angles, rotation_angle_between};
 use trackfuse::error::CliError;
 use trackfuse::sim::session::{Fault, SessionSimSpec, SimulatedSession, Turning, simulate_session};
@@ -408,107 +409,6 @@ fn outlier_rows_are_named_and_left_out() {
     assert!(out.alignment.stations[1].poses == 11);
 }
 
-/// Table 2 of the paper: the twelve printed C_g^n matrices and the angles
-/// printed beside them (yaw, pitch, roll, deg).
-const TABLE2: [([[f64; 3]; 3], [f64; 3]); 12] = [
-    (
-        [
-            [0.757416, -0.651733, 0.024910],
-            [0.654029, 0.758383, 0.001283],
-            [-0.019009, 0.021026, 1.000554],
-        ],
-        [-40.7747, -0.0735, 1.4261],
-    ),
-    (
-        [
-            [0.757119, -0.651896, 0.026083],
-            [0.652924, 0.757371, 0.001478],
-            [-0.018271, 0.021079, 0.998987],
-        ],
-        [-40.7643, -0.0846, 1.4956],
-    ),
-    (
-        [
-            [0.757974, -0.652143, 0.027562],
-            [0.653540, 0.756935, 0.001680],
-            [-0.018103, 0.020992, 0.999910],
-        ],
-        [-40.8075, -0.0963, 1.5789],
-    ),
-    (
-        [
-            [0.757985, -0.652466, 0.029978],
-            [0.653212, 0.756744, 0.001483],
-            [-0.018677, 0.021310, 0.999823],
-        ],
-        [-40.8003, -0.0850, 1.7174],
-    ),
-    (
-        [
-            [0.757841, -0.652721, 0.031622],
-            [0.652559, 0.757139, 0.000458],
-            [-0.018629, 0.021459, 0.999799],
-        ],
-        [-40.7572, -0.0262, 1.8116],
-    ),
-    (
-        [
-            [0.757423, -0.653157, 0.032481],
-            [0.652142, 0.757245, -0.000785],
-            [-0.018384, 0.021155, 0.999613],
-        ],
-        [-40.7352, 0.0450, 1.8611],
-    ),
-    (
-        [
-            [0.756933, -0.653137, 0.033510],
-            [0.652297, 0.757797, -0.002553],
-            [-0.018496, 0.021436, 0.999777],
-        ],
-        [-40.7212, 0.1463, 1.9197],
-    ),
-    (
-        [
-            [0.756674, -0.653063, 0.033942],
-            [0.652569, 0.757712, -0.004342],
-            [-0.018640, 0.021584, 0.999661],
-        ],
-        [-40.7362, 0.2488, 1.9446],
-    ),
-    (
-        [
-            [0.756116, -0.653025, 0.033457],
-            [0.652366, 0.757399, -0.005652],
-            [-0.018815, 0.021140, 0.998846],
-        ],
-        [-40.7391, 0.3238, 1.9184],
-    ),
-    (
-        [
-            [0.756837, -0.652028, 0.031902],
-            [0.653875, 0.757977, -0.007708],
-            [-0.017988, 0.021068, 1.000151],
-        ],
-        [-40.7830, 0.4416, 1.8270],
-    ),
-    (
-        [
-            [0.756666, -0.651712, 0.030546],
-            [0.653309, 0.757593, -0.008838],
-            [-0.018008, 0.020953, 0.999132],
-        ],
-        [-40.7728, 0.5064, 1.7511],
-    ),
-    (
-        [
-            [0.756969, -0.651890, 0.029360],
-            [0.653830, 0.757152, -0.009041],
-            [-0.017475, 0.020421, 0.999472],
-        ],
-        [-40.8119, 0.5180, 1.6826],
-    ),
-];
-
 fn numbers(line: &str) -> Vec<f64> {
     line.split_whitespace()
         .filter_map(|w| w.parse().ok())
@@ -517,7 +417,7 @@ fn numbers(line: &str) -> Vec<f64> {
 
 #[test]
 fn the_listing_reproduces_table_2_angles_and_table_3_statistics_from_the_printed_matrices() {
-    let poses: Vec<(String, nalgebra::Matrix3<f64>)> = TABLE2
+    let poses: Vec<(String, nalgebra::Matrix3<f64>)> = PAPER_TABLE2
         .iter()
         .enumerate()
         .map(|(k, (m, _))| {
@@ -538,7 +438,7 @@ fn the_listing_reproduces_table_2_angles_and_table_3_statistics_from_the_printed
     {
         let v = numbers(line);
         let angle = *v.last().unwrap();
-        let printed = TABLE2[k / 3].1[k % 3];
+        let printed = PAPER_TABLE2[k / 3].1[k % 3];
         // The printed matrices carry 6 decimals, which fix the angles to a
         // few 1e-4 deg; the paper computed its angles before rounding.
         assert!(

@@ -6,20 +6,8 @@ use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-fn trackfuse(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_trackfuse"))
-        .args(args)
-        .output()
-        .expect("the binary runs")
-}
-
-/// A scratch directory unique to one test (and one run).
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("trackfuse-cal-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+mod support;
+use support::{scratch, trackfuse};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()

@@ -1,22 +1,11 @@
 //! The real binary: `trackfuse replay`, `simulate` and `check-config`,
 //! their exit codes and their error messages.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Output;
 
-fn trackfuse(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_trackfuse"))
-        .args(args)
-        .output()
-        .expect("the binary runs")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("trackfuse-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+mod support;
+use support::{scratch, trackfuse};
 
 fn demo(file: &str) -> String {
     format!("{}/tests/data/demo/{file}", env!("CARGO_MANIFEST_DIR"))

@@ -4,6 +4,8 @@
 #![allow(dead_code)]
 
 use nalgebra::{Matrix3, Vector3};
+use std::path::PathBuf;
+use std::process::{Command, Output};
 use trackfuse::core::engine::{Engine, EngineConfig, FusedState};
 use trackfuse::core::mechanization::{ForcePolynomial, NavState, advance};
 use trackfuse::fusion_run::fuse_streams;
@@ -129,4 +131,20 @@ pub fn rms(v: impl Iterator<Item = f64>) -> f64 {
         n += 1;
     }
     (s / n as f64).sqrt()
+}
+
+/// Runs the real `trackfuse` binary with `args`.
+pub fn trackfuse(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_trackfuse"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+/// A fresh scratch directory unique to one test and one run.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("trackfuse-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
 }
