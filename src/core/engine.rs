@@ -143,7 +143,7 @@ impl FusedState {
 /// Why the engine refused a sample or report (it is skipped, counted, and
 /// the engine state is unchanged).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum InputError {
+pub enum Refused {
     NonFinite,
     /// Outside what the sensor can physically report (|f| over 50 g, pitch
     /// beyond +-90 deg, a fix more than 10 km away).
@@ -349,15 +349,15 @@ impl Engine {
     }
 
     /// Queues a tracker report; it is applied with the next AHRS sample.
-    pub fn on_tracker(&mut self, report: TrackerReport) -> Result<(), InputError> {
+    pub fn on_tracker(&mut self, report: TrackerReport) -> Result<(), Refused> {
         if let Some(p) = report.position {
             if !p.iter().all(|x| x.is_finite()) {
                 self.stats.reports_rejected += 1;
-                return Err(InputError::NonFinite);
+                return Err(Refused::NonFinite);
             }
             if p.norm() > MAX_FIX_RANGE_M {
                 self.stats.reports_rejected += 1;
-                return Err(InputError::OutOfRange);
+                return Err(Refused::OutOfRange);
             }
         }
         let floor = self.pending.last().map(|r| r.t).or(self.last_report_t);
@@ -365,7 +365,7 @@ impl Engine {
             || self.solution.as_ref().is_some_and(|s| report.t < s.t)
         {
             self.stats.reports_late += 1;
-            return Err(InputError::NotAfterPrevious);
+            return Err(Refused::NotAfterPrevious);
         }
         if !self.pending.push(report) {
             self.stats.reports_overflowed += 1;
@@ -375,7 +375,7 @@ impl Engine {
 
     /// Fuses one AHRS sample (and every queued report up to its time) and
     /// returns the state at the sample's time.
-    pub fn on_ahrs(&mut self, sample: AhrsSample) -> Result<FusedState, InputError> {
+    pub fn on_ahrs(&mut self, sample: AhrsSample) -> Result<FusedState, Refused> {
         let a = sample.attitude;
         if !(a.heading.is_finite()
             && a.pitch.is_finite()
@@ -383,17 +383,17 @@ impl Engine {
             && sample.f_b.iter().all(|x| x.is_finite()))
         {
             self.stats.ahrs_rejected += 1;
-            return Err(InputError::NonFinite);
+            return Err(Refused::NonFinite);
         }
         if sample.f_b.norm() > MAX_SPECIFIC_FORCE
             || a.pitch.abs() > std::f64::consts::FRAC_PI_2 + 1e-9
         {
             self.stats.ahrs_rejected += 1;
-            return Err(InputError::OutOfRange);
+            return Err(Refused::OutOfRange);
         }
         if self.cur.is_some_and(|c| sample.t <= c.t) {
             self.stats.ahrs_rejected += 1;
-            return Err(InputError::NotAfterPrevious);
+            return Err(Refused::NotAfterPrevious);
         }
         self.stats.ahrs_samples += 1;
         let node = Node {
@@ -797,15 +797,15 @@ mod tests {
     fn refuses_bad_samples_without_changing_state() {
         let mut e = Engine::new(test_config());
         e.on_ahrs(level(10)).unwrap();
-        assert_eq!(e.on_ahrs(level(10)), Err(InputError::NotAfterPrevious));
+        assert_eq!(e.on_ahrs(level(10)), Err(Refused::NotAfterPrevious));
         let mut bad = level(20);
         bad.f_b.x = f64::NAN;
-        assert_eq!(e.on_ahrs(bad), Err(InputError::NonFinite));
+        assert_eq!(e.on_ahrs(bad), Err(Refused::NonFinite));
         let bad_fix = TrackerReport {
             t: Timestamp(30_000_000),
             position: Some(Vector3::new(f64::INFINITY, 0.0, 0.0)),
         };
-        assert_eq!(e.on_tracker(bad_fix), Err(InputError::NonFinite));
+        assert_eq!(e.on_tracker(bad_fix), Err(Refused::NonFinite));
         assert_eq!(e.stats().ahrs_rejected, 2);
         assert_eq!(e.stats().reports_rejected, 1);
         assert!(e.on_ahrs(level(20)).is_ok());
