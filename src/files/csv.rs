@@ -391,12 +391,11 @@ impl<'a, const N: usize> Row<'a, N> {
     /// Field `i` as a finite number.
     pub(crate) fn f64(&self, i: usize) -> Result<f64, InputError> {
         let s = self.fields[i];
-        match s.parse::<f64>() {
-            Ok(x) if x.is_finite() => Ok(x),
-            Ok(_) => Err(self.error(i, format!("{} is not a finite number", show(s)))),
-            Err(_) if s.is_empty() => Err(self.error(i, "empty; expected a number".to_string())),
-            Err(_) => Err(self.error(i, format!("{} is not a number", show(s)))),
-        }
+        parse_finite_f64(s).map_err(|e| match e {
+            NumberError::NotFinite => self.error(i, format!("{} is not a finite number", show(s))),
+            NumberError::Empty => self.error(i, "empty; expected a number".to_string()),
+            NumberError::NotANumber => self.error(i, format!("{} is not a number", show(s))),
+        })
     }
 
     /// Field `i` as a time stamp (decimal seconds, exact to the nanosecond).
@@ -409,6 +408,30 @@ impl<'a, const N: usize> Row<'a, N> {
                 self.error(i, format!("{} is not a time stamp: {e}", show(s)))
             }
         })
+    }
+}
+
+/// Why a field is not a finite number.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum NumberError {
+    Empty,
+    NotANumber,
+    /// `nan`, `inf` or a value beyond the f64 range.
+    NotFinite,
+}
+
+/// The number rule of every text input, the CSV files and the devices'
+/// text protocols alike, so a value reads the same wherever it is written:
+/// `str::parse::<f64>` on the already trimmed text (`12`, `-1.5`, `.5`,
+/// `1e-3`), and NaN and infinities refused, since no sample or coordinate
+/// can be one and they would poison the filter.
+#[inline]
+pub(crate) fn parse_finite_f64(s: &str) -> Result<f64, NumberError> {
+    match s.parse::<f64>() {
+        Ok(x) if x.is_finite() => Ok(x),
+        Ok(_) => Err(NumberError::NotFinite),
+        Err(_) if s.is_empty() => Err(NumberError::Empty),
+        Err(_) => Err(NumberError::NotANumber),
     }
 }
 

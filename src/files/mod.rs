@@ -28,6 +28,7 @@ mod tracker;
 mod truth;
 
 pub use ahrs::{AHRS_COLUMNS, AhrsReader, AhrsWriter};
+pub(crate) use csv::parse_finite_f64;
 pub use output::{OUTPUT_COLUMNS, OutputWriter};
 pub use tracker::{TRACKER_COLUMNS, TrackerReader, TrackerWriter};
 pub use truth::{TRUTH_COLUMNS, TruthReader, TruthRow, TruthWriter};

@@ -2,3 +2,7 @@
 //! and back. No I/O, no clocks, no allocation per frame; every decoder is a
 //! state machine fed with byte slices that counts what it skips and never
 //! panics (see the property tests and `fuzz/`).
+
+pub mod ahrs_text;
+pub mod line;
+pub mod tracker_text;
