@@ -5,4 +5,6 @@
 
 pub mod ahrs_text;
 pub mod line;
+pub mod subscriptions;
+pub mod telegram;
 pub mod tracker_text;
