@@ -36,6 +36,9 @@ use crate::error::{InputError, Location};
 /// keys (a fixed conversion factor, not the site's gravity).
 pub const STANDARD_GRAVITY: f64 = 9.806_65;
 
+/// Largest `output.max_subscribers`: the daemon reserves its table up front.
+pub const MAX_SUBSCRIBERS: usize = 4096;
+
 /// How far from a proper rotation a matrix given in a file may be, as the
 /// largest entry of `C^T C - I` and as `|det C - 1|`. Files carry rotations
 /// rounded to some digits; anything worse than this is a mistake, not
@@ -1133,12 +1136,16 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
     let max_subscribers = match &o.max_subscribers {
         None => d.max_subscribers,
         Some(v) => match usize::try_from(*v.get_ref()) {
-            Ok(n) if n >= 1 => n,
+            // The subscription table is reserved up front: bound it.
+            Ok(n) if (1..=MAX_SUBSCRIBERS).contains(&n) => n,
             _ => {
                 c.push(
                     v.span(),
                     "output.max_subscribers",
-                    format!("{} is out of range; expected an integer >= 1", v.get_ref()),
+                    format!(
+                        "{} is out of range; expected an integer from 1 to {MAX_SUBSCRIBERS}",
+                        v.get_ref()
+                    ),
                 );
                 d.max_subscribers
             }

@@ -7,7 +7,7 @@
 //! Everything here is pure and allocation-free; angles are radians unless a
 //! name says `_deg`.
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 /// The eq. 7 attitude angles of the AHRS body relative to g, in radians.
 ///
@@ -206,8 +206,12 @@ pub fn rotation_angle_between(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
 
 /// Hamilton unit quaternion (scalar first) of a rotation matrix `C_b^n`: it
 /// rotates b coordinates into n.
+///
+/// Closed form (Shepperd's method, through nalgebra's
+/// `from_rotation_matrix`): it never iterates, so no input can make it
+/// loop. The input must be a rotation, as every attitude in trackfuse is.
 pub fn quaternion_from_matrix(c_b_n: &Matrix3<f64>) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_matrix_eps(c_b_n, 1e-12, 100, UnitQuaternion::identity())
+    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*c_b_n))
 }
 
 /// Skew-symmetric cross-product matrix: `skew(a) * b = a x b`.
