@@ -1,30 +1,11 @@
-#![allow(unsafe_code)] // the counting allocator must implement GlobalAlloc
 //! The per-sample path allocates nothing: a counting global allocator
 //! watches the engine (and the CSV writer) over thousands of samples.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-
-struct Counting;
-
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+#[path = "support/counting_alloc.rs"]
+mod counting_alloc;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: counting_alloc::Counting = counting_alloc::Counting;
 
 mod support;
 
@@ -51,10 +32,10 @@ fn the_fusion_step_allocates_nothing() {
         modes
     };
     feed(&mut engine, 0..1000, &mut ti);
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let before = counting_alloc::allocations();
     // The rest of the minute: tracker mode, three occlusions, an outlier.
     let modes = feed(&mut engine, 1000..sim.ahrs.len(), &mut ti);
-    let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    let allocations = counting_alloc::allocations() - before;
     println!(
         "{} samples (modes invalid/tracker/dead reckoning {modes:?}): {allocations} allocations",
         sim.ahrs.len() - 1000

@@ -1,32 +1,13 @@
-#![allow(unsafe_code)] // the counting allocator must implement GlobalAlloc
 //! The text protocols' per-line path allocates nothing: a counting global
 //! allocator watches the decoders and encoders over thousands of lines, fed
 //! in reads cut at odd places (so lines also span reads) with garbage and
 //! oversize lines among them.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-
-struct Counting;
-
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+#[path = "support/counting_alloc.rs"]
+mod counting_alloc;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: counting_alloc::Counting = counting_alloc::Counting;
 
 use nalgebra::{Matrix3, Vector3};
 use trackfuse::config::{LengthUnit, Mounting};
@@ -49,7 +30,7 @@ fn text_protocols_allocate_nothing_per_line() {
     let mut decoder = AhrsTextDecoder::new(*mounting.c_s_b());
     let mut tracker = TrackerTextDecoder::new(LengthUnit::Millimetre);
 
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let before = counting_alloc::allocations();
     for i in 0..LINES {
         let k = i as f64;
         let sample = AhrsSample {
@@ -71,9 +52,9 @@ fn text_protocols_allocate_nothing_per_line() {
             tracker_stream.extend_from_slice(b"# comment\r\n");
         }
     }
-    let encode_allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    let encode_allocations = counting_alloc::allocations() - before;
 
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let before = counting_alloc::allocations();
     let (mut samples, mut reports) = (0usize, 0usize);
     let mut rotation_sum = Matrix3::zeros();
     for chunk in ahrs_stream.chunks(61) {
@@ -85,7 +66,7 @@ fn text_protocols_allocate_nothing_per_line() {
     for chunk in tracker_stream.chunks(37) {
         tracker.feed(chunk, |_| reports += 1);
     }
-    let decode_allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    let decode_allocations = counting_alloc::allocations() - before;
 
     println!(
         "{samples} samples, {reports} reports: {encode_allocations} allocations encoding, \

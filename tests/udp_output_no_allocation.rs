@@ -1,12 +1,9 @@
-#![allow(unsafe_code)] // the counting allocator must implement GlobalAlloc
 //! The UDP output path allocates nothing after construction: a counting
 //! global allocator watches the subscription table through handshakes,
 //! renewals, refusals, lapses and thousands of telegrams encoded per
 //! destination.
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use nalgebra::{Matrix3, Vector3};
 use trackfuse::config::OutputConfig;
@@ -17,26 +14,11 @@ use trackfuse::protocol::telegram::{
     Cookie, CookieReply, Flags, Op, PoseTelegram, SubscriptionRequest,
 };
 
-struct Counting;
-
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+#[path = "support/counting_alloc.rs"]
+mod counting_alloc;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: counting_alloc::Counting = counting_alloc::Counting;
 
 #[test]
 fn the_output_path_allocates_nothing() {
@@ -67,7 +49,7 @@ fn the_output_path_allocates_nothing() {
     let mut req = [0u8; 96];
     let mut sent = 0u64;
 
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let before = counting_alloc::allocations();
     for k in 0..20_000i64 {
         let now = Timestamp(k * 2_500_000); // 400 Hz estimates, 50 s
         // Every 50 ms one source sends a request (some renew, some join a
@@ -104,7 +86,7 @@ fn the_output_path_allocates_nothing() {
         }
         let _ = table.next_due(100.0);
     }
-    let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    let allocations = counting_alloc::allocations() - before;
     let c = *table.counters();
     println!("{sent} telegrams, {c:?}: {allocations} allocations");
     assert!(sent > 5_000 && c.table_full > 0 && c.lapsed + c.unsubscribed > 0);
