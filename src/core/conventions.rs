@@ -7,7 +7,7 @@
 //! Everything here is pure and allocation-free; angles are radians unless a
 //! name says `_deg`.
 
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 
 /// The eq. 7 attitude angles of the AHRS body relative to g, in radians.
 ///
@@ -207,11 +207,46 @@ pub fn rotation_angle_between(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
 /// Hamilton unit quaternion (scalar first) of a rotation matrix `C_b^n`: it
 /// rotates b coordinates into n.
 ///
-/// Closed form (Shepperd's method, through nalgebra's
-/// `from_rotation_matrix`): it never iterates, so no input can make it
-/// loop. The input must be a rotation, as every attitude in trackfuse is.
-pub fn quaternion_from_matrix(c_b_n: &Matrix3<f64>) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*c_b_n))
+/// Closed form (Shepperd's method: the largest of the four diagonal
+/// combinations picks the stable branch), so no input can make it iterate
+/// or allocate. The input must be a rotation, as every attitude here is.
+pub fn quaternion_from_matrix(m: &Matrix3<f64>) -> UnitQuaternion<f64> {
+    let (m00, m11, m22) = (m[(0, 0)], m[(1, 1)], m[(2, 2)]);
+    let trace = m00 + m11 + m22;
+    let (w, x, y, z) = if trace > 0.0 {
+        let s = 2.0 * (trace + 1.0).sqrt();
+        (
+            0.25 * s,
+            (m[(2, 1)] - m[(1, 2)]) / s,
+            (m[(0, 2)] - m[(2, 0)]) / s,
+            (m[(1, 0)] - m[(0, 1)]) / s,
+        )
+    } else if m00 > m11 && m00 > m22 {
+        let s = 2.0 * (1.0 + m00 - m11 - m22).sqrt();
+        (
+            (m[(2, 1)] - m[(1, 2)]) / s,
+            0.25 * s,
+            (m[(0, 1)] + m[(1, 0)]) / s,
+            (m[(0, 2)] + m[(2, 0)]) / s,
+        )
+    } else if m11 > m22 {
+        let s = 2.0 * (1.0 + m11 - m00 - m22).sqrt();
+        (
+            (m[(0, 2)] - m[(2, 0)]) / s,
+            (m[(0, 1)] + m[(1, 0)]) / s,
+            0.25 * s,
+            (m[(1, 2)] + m[(2, 1)]) / s,
+        )
+    } else {
+        let s = 2.0 * (1.0 + m22 - m00 - m11).sqrt();
+        (
+            (m[(1, 0)] - m[(0, 1)]) / s,
+            (m[(0, 2)] + m[(2, 0)]) / s,
+            (m[(1, 2)] + m[(2, 1)]) / s,
+            0.25 * s,
+        )
+    };
+    UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z))
 }
 
 /// Skew-symmetric cross-product matrix: `skew(a) * b = a x b`.
@@ -438,6 +473,17 @@ mod tests {
     }
 
     #[test]
+    fn quaternion_every_branch() {
+        // Half turns about each axis exercise the three non-trace branches.
+        let v = Vector3::new(0.3, -1.2, 2.0);
+        for c in [r_x(3.1), r_y(3.1), r_z(3.1), r_x(0.2), r_x(std::f64::consts::PI)] {
+            let q = quaternion_from_matrix(&c);
+            assert!((q * v - c * v).norm() < 1e-12, "{c}");
+            assert!((q.norm() - 1.0).abs() < 1e-15);
+        }
+    }
+
+    #[test]
     fn nearest_rotation_of_a_reflection_is_proper() {
         let m = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
         let nr = nearest_rotation(&m);
@@ -484,7 +530,7 @@ mod tests {
         }
 
         #[test]
-        fn quaternion_matches_matrix(e in euler_strategy(), v in prop::array::uniform3(-10.0f64..10.0)) {
+        fn quaternion_matches_matrix(e in prop_oneof![euler_strategy(), (prop::sample::select(vec![180.0f64, -179.9, 90.0]), -1.0f64..1.0, prop::sample::select(vec![180.0f64, 0.0, 179.5])).prop_map(|(h, p, r)| Euler::from_deg(h, p, r))], v in prop::array::uniform3(-10.0f64..10.0)) {
             let c = e.c_b_g();
             let q = quaternion_from_matrix(&c);
             let v = Vector3::from(v);
