@@ -476,7 +476,13 @@ mod tests {
     fn quaternion_every_branch() {
         // Half turns about each axis exercise the three non-trace branches.
         let v = Vector3::new(0.3, -1.2, 2.0);
-        for c in [r_x(3.1), r_y(3.1), r_z(3.1), r_x(0.2), r_x(std::f64::consts::PI)] {
+        for c in [
+            r_x(3.1),
+            r_y(3.1),
+            r_z(3.1),
+            r_x(0.2),
+            r_x(std::f64::consts::PI),
+        ] {
             let q = quaternion_from_matrix(&c);
             assert!((q * v - c * v).norm() < 1e-12, "{c}");
             assert!((q.norm() - 1.0).abs() < 1e-15);
