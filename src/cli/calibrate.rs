@@ -497,6 +497,28 @@ pub struct CalibrationOutput {
     pub parsed: ParsedSession,
 }
 
+/// One `[[stations]]` entry; both methods report a station the same way.
+fn alignment_station(
+    name: &str,
+    c_g_n: &Matrix3<f64>,
+    angles: &Table2Angles,
+    sigma_rad: [f64; 3],
+    poses: usize,
+) -> AlignmentStation {
+    let s = sigma_rad.map(f64::to_degrees);
+    AlignmentStation {
+        name: name.to_string(),
+        c_g_n: matrix_to_rows(c_g_n),
+        euler_deg: angles_deg(angles),
+        sigma_deg: AnglesDeg {
+            yaw: s[0],
+            pitch: s[1],
+            roll: s[2],
+        },
+        poses: poses as u32,
+    }
+}
+
 fn angles_deg(a: &Table2Angles) -> AnglesDeg {
     let d = a.to_deg();
     AnglesDeg {
@@ -829,19 +851,14 @@ pub fn calibrate_parsed(
             let stations = sol
                 .stations
                 .iter()
-                .map(|st| AlignmentStation {
-                    name: session.stations[st.station].clone(),
-                    c_g_n: matrix_to_rows(&st.c_g_n),
-                    euler_deg: angles_deg(&st.angles),
-                    sigma_deg: {
-                        let s = st.sigma.map(f64::to_degrees);
-                        AnglesDeg {
-                            yaw: s[0],
-                            pitch: s[1],
-                            roll: s[2],
-                        }
-                    },
-                    poses: st.poses as u32,
+                .map(|st| {
+                    alignment_station(
+                        &session.stations[st.station],
+                        &st.c_g_n,
+                        &st.angles,
+                        st.sigma,
+                        st.poses,
+                    )
                 })
                 .collect();
             let body = AlignmentBody {
@@ -864,19 +881,14 @@ pub fn calibrate_parsed(
             let stations = sol
                 .stations
                 .iter()
-                .map(|st| AlignmentStation {
-                    name: session.stations[st.station].clone(),
-                    c_g_n: matrix_to_rows(&st.c_g_n),
-                    euler_deg: angles_deg(&st.angles),
-                    sigma_deg: {
-                        let s = st.sigma.map(f64::to_degrees);
-                        AnglesDeg {
-                            yaw: s[0],
-                            pitch: s[1],
-                            roll: s[2],
-                        }
-                    },
-                    poses: st.poses as u32,
+                .map(|st| {
+                    alignment_station(
+                        &session.stations[st.station],
+                        &st.c_g_n,
+                        &st.angles,
+                        st.sigma,
+                        st.poses,
+                    )
                 })
                 .collect();
             // Estimated on SO(3) throughout: there is no raw matrix to project.
