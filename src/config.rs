@@ -624,12 +624,8 @@ impl fmt::Display for IpNetwork {
 /// Reads, parses and validates the config file at `path`. On failure every
 /// problem found is returned, each with its line and column.
 pub fn load(path: &Path) -> Result<Config, Vec<InputError>> {
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        vec![file_error(
-            path,
-            format!("cannot read the config file: {e}"),
-        )]
-    })?;
+    let text = crate::files::read_text_bounded(path, crate::files::MAX_CONFIG_BYTES)
+        .map_err(|e| vec![file_error(path, format!("config file: {e}"))])?;
     parse(&text, path)
 }
 
@@ -1803,17 +1799,18 @@ fn validate_alignment(
                 return None;
             };
             let file_path = resolve_relative(config_path, Path::new(file.get_ref()));
-            let text = match std::fs::read_to_string(&file_path) {
-                Ok(t) => t,
-                Err(e) => {
-                    c.push(
-                        file.span(),
-                        "alignment.file",
-                        format!("cannot read {}: {e}", file_path.display()),
-                    );
-                    return None;
-                }
-            };
+            let text =
+                match crate::files::read_text_bounded(&file_path, crate::files::MAX_CONFIG_BYTES) {
+                    Ok(t) => t,
+                    Err(e) => {
+                        c.push(
+                            file.span(),
+                            "alignment.file",
+                            format!("{}: {e}", file_path.display()),
+                        );
+                        return None;
+                    }
+                };
             let af = match AlignmentFile::parse(&text, &file_path) {
                 Ok(af) => af,
                 Err(errs) => {
@@ -2101,12 +2098,8 @@ impl AlignmentFile {
     /// matrix a proper rotation within [`ROTATION_TOLERANCE`], station names
     /// unique and not empty. Errors name the file and line.
     pub fn load(path: &Path) -> Result<AlignmentFile, Vec<InputError>> {
-        let text = std::fs::read_to_string(path).map_err(|e| {
-            vec![file_error(
-                path,
-                format!("cannot read the alignment file: {e}"),
-            )]
-        })?;
+        let text = crate::files::read_text_bounded(path, crate::files::MAX_CONFIG_BYTES)
+            .map_err(|e| vec![file_error(path, format!("alignment file: {e}"))])?;
         Self::parse(&text, path)
     }
 

@@ -13,7 +13,7 @@ use crate::core::calibration::{
     CalibrationError, Observation, Phase, Session, TargetGeometry, validate,
 };
 use crate::core::conventions::{Euler, Table2Angles, rotation_angle_between};
-use crate::error::{CliError, InputError, Location};
+use crate::error::{CliError, ErrorTally, InputError, Location};
 use nalgebra::{Matrix3, Vector3};
 use serde::Deserialize;
 use std::collections::HashMap;
@@ -155,7 +155,7 @@ pub fn parse_session(
     target: &TargetGeometry,
     rigid_tolerance_m: f64,
 ) -> Result<ParsedSession, Vec<InputError>> {
-    let mut errors = Vec::new();
+    let mut errors = ErrorTally::default();
     let mut map: Option<[usize; 15]> = None;
     let mut width = 0;
     let mut session = Session::default();
@@ -168,6 +168,19 @@ pub fn parse_session(
         let lineno = i + 1;
         last_line = lineno;
         let line = raw.strip_suffix('\r').unwrap_or(raw);
+        if line.len() > crate::files::MAX_LINE_BYTES {
+            errors.push(file_error(
+                path,
+                lineno,
+                crate::files::MAX_LINE_BYTES + 1,
+                "",
+                format!(
+                    "line longer than {} bytes: not a session row",
+                    crate::files::MAX_LINE_BYTES
+                ),
+            ));
+            continue;
+        }
         let t = line.trim();
         if t.is_empty() || t.starts_with('#') {
             continue;
@@ -207,7 +220,7 @@ pub fn parse_session(
                 }
             }
             if !errors.is_empty() {
-                return Err(errors);
+                return Err(errors.into_errors());
             }
             width = fields.len();
             map = Some(m);
@@ -229,10 +242,10 @@ pub fn parse_session(
             ));
             continue;
         }
-        let before = errors.len();
+        let before = errors.total();
         let at = |c: usize| fields[map[c]];
         let cols: [usize; 15] = std::array::from_fn(|c| at(c).0);
-        let number = |c: usize, errors: &mut Vec<InputError>| -> f64 {
+        let number = |c: usize, errors: &mut ErrorTally| -> f64 {
             let (col, s) = at(c);
             match s.parse::<f64>() {
                 Ok(v) if v.is_finite() => v,
@@ -317,7 +330,7 @@ pub fn parse_session(
                 format!("duplicate step {step} of station {station:?}, phase {phase} (first on line {first})"),
             ));
         }
-        if errors.len() > before {
+        if errors.total() > before {
             continue;
         }
         let points = [0, 1, 2].map(|p| Vector3::new(v[3 * p], v[3 * p + 1], v[3 * p + 2]) * 1e-3);
@@ -391,7 +404,7 @@ pub fn parse_session(
             path: path.to_path_buf(),
         })
     } else {
-        Err(errors)
+        Err(errors.into_errors())
     }
 }
 
@@ -444,23 +457,22 @@ pub fn parse_target(text: &str, path: &Path) -> Result<TargetGeometry, Vec<Input
     })
 }
 
-fn read_text(path: &Path) -> Result<String, CliError> {
-    std::fs::read_to_string(path).map_err(|e| {
-        CliError::Input(vec![file_error(
-            path,
-            1,
-            1,
-            "",
-            format!("cannot read the file: {e}"),
-        )])
-    })
+/// The largest session file read, bytes: hundreds of rows are a session,
+/// 16 MiB is about 100 000.
+pub const MAX_SESSION_BYTES: u64 = 16 << 20;
+
+fn read_text(path: &Path, max_bytes: u64) -> Result<String, CliError> {
+    crate::files::read_text_bounded(path, max_bytes)
+        .map_err(|e| CliError::Input(vec![file_error(path, 1, 1, "", e)]))
 }
 
 /// Reads `--target`, or the paper's Table 1 without one.
 pub fn read_target(path: Option<&Path>) -> Result<TargetGeometry, CliError> {
     match path {
         None => Ok(TargetGeometry::paper()),
-        Some(p) => parse_target(&read_text(p)?, p).map_err(CliError::Input),
+        Some(p) => {
+            parse_target(&read_text(p, crate::files::MAX_CONFIG_BYTES)?, p).map_err(CliError::Input)
+        }
     }
 }
 
@@ -803,7 +815,7 @@ pub fn calibrate(args: &CalibrateArgs) -> Result<CalibrationOutput, CliError> {
         )));
     }
     let target = read_target(args.target.as_deref())?;
-    let text = read_text(&args.input)?;
+    let text = read_text(&args.input, MAX_SESSION_BYTES)?;
     let parsed = parse_session(&text, &args.input, &target, args.rigid_tolerance_mm * 1e-3)
         .map_err(CliError::Input)?;
     if let Err(errors) = validate(&parsed.session) {

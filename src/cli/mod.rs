@@ -51,19 +51,32 @@ pub enum Command {
 pub fn main() -> i32 {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
+        Err(e) if e.use_stderr() => {
+            // Plain text, and what it quotes from the command line escaped
+            // (clap would print a value's control characters raw).
+            let text = e.render().to_string();
+            let lines: Vec<_> = text.lines().map(crate::error::escape_controls).collect();
+            eprintln!("{}", lines.join("\n"));
+            return 2;
+        }
         Err(e) => {
-            let code = if e.use_stderr() { 2 } else { 0 };
+            // --help, --version.
             let _ = e.print();
-            return code;
+            return 0;
         }
     };
     match run(cli.command) {
         Ok(()) => 0,
         Err(e) => {
             match &e {
-                // Each line already starts with FILE:LINE:COL, as compilers do.
+                // Each line already starts with FILE:LINE:COL, as compilers
+                // do, and has what it echoes escaped.
                 CliError::Input(_) => eprintln!("{e}"),
-                _ => eprintln!("trackfuse: {e:#}"),
+                // A path or a value from the command line, escaped too.
+                _ => eprintln!(
+                    "trackfuse: {}",
+                    crate::error::escape_controls(&format!("{e:#}"))
+                ),
             }
             e.exit_code()
         }

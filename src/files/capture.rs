@@ -27,6 +27,7 @@
 use std::io::{self, BufRead, Write};
 use std::path::Path;
 
+use super::csv::{MAX_LINE_BYTES, check_time_range, read_line_limited};
 use crate::core::time::{Timestamp, parse_seconds};
 use crate::error::{InputError, Location};
 
@@ -35,6 +36,12 @@ pub const CAPTURE_MAGIC: &str = "# trackfuse capture 1";
 
 /// Bytes in one `data` record at most (longer reads are split).
 pub const MAX_DATA_PER_RECORD: usize = 256;
+
+/// The largest capture [`read_capture`] takes, bytes: it is read whole
+/// into memory (about its own size). An hour of a 400 Hz Xsens device is
+/// about 250 MB; a larger recording is split, or decoded as a stream of
+/// raw bytes.
+pub const MAX_CAPTURE_BYTES: u64 = 1 << 30;
 
 /// Which device a capture is of.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -200,7 +207,7 @@ impl<W: Write> CaptureWriter<W> {
 /// (`ahrs.cap:12:22: data: "zz" is not a hex byte`). Reading stops at the
 /// first error: a capture is a recording, and a damaged one should be
 /// looked at, not half-used.
-pub fn read_capture(input: impl BufRead, file: &Path) -> Result<Capture, InputError> {
+pub fn read_capture(mut input: impl BufRead, file: &Path) -> Result<Capture, InputError> {
     let err = |line: usize, column: usize, field: &str, message: String| InputError {
         location: Location::new(file, line, column),
         field: field.to_string(),
@@ -210,10 +217,48 @@ pub fn read_capture(input: impl BufRead, file: &Path) -> Result<Capture, InputEr
     let mut protocol = None;
     let mut comments = Vec::new();
     let mut records: Vec<CaptureRecord> = Vec::new();
-    for (i, line) in input.lines().enumerate() {
-        let n = i + 1;
-        let line = line.map_err(|e| err(n, 1, "", format!("cannot read: {e}")))?;
-        let line = line.strip_suffix('\r').unwrap_or(&line);
+    let mut buf = Vec::with_capacity(32 + 3 * MAX_DATA_PER_RECORD);
+    let mut size: u64 = 0;
+    for n in 1.. {
+        // Line by line, each bounded, the whole bounded: `/dev/zero` or a
+        // 300 MB line is an error, not memory without end.
+        buf.clear();
+        let len = match read_line_limited(&mut input, &mut buf, MAX_LINE_BYTES + 2) {
+            Ok(Some(0)) => break,
+            Ok(Some(len)) => len,
+            Ok(None) => {
+                return Err(err(
+                    n,
+                    MAX_LINE_BYTES + 1,
+                    "",
+                    format!("line longer than {MAX_LINE_BYTES} bytes: not a capture record"),
+                ));
+            }
+            Err(e) => return Err(err(n, 1, "", format!("cannot read: {e}"))),
+        };
+        size += len as u64;
+        if size > MAX_CAPTURE_BYTES {
+            return Err(err(
+                n,
+                1,
+                "",
+                format!(
+                    "the capture is larger than {MAX_CAPTURE_BYTES} bytes (1 GiB), the most read into memory; split it, or decode its bytes as a raw stream"
+                ),
+            ));
+        }
+        let line = std::str::from_utf8(&buf)
+            .map_err(|_| err(n, 1, "", "invalid UTF-8; expected text".to_string()))?;
+        let line = line.strip_suffix('\n').unwrap_or(line);
+        let line = line.strip_suffix('\r').unwrap_or(line);
+        if line.len() > MAX_LINE_BYTES {
+            return Err(err(
+                n,
+                MAX_LINE_BYTES + 1,
+                "",
+                format!("line longer than {MAX_LINE_BYTES} bytes: not a capture record"),
+            ));
+        }
         if n == 1 {
             if line != CAPTURE_MAGIC {
                 return Err(err(
@@ -263,7 +308,10 @@ pub fn read_capture(input: impl BufRead, file: &Path) -> Result<Capture, InputEr
             continue;
         }
         let (t_text, rest) = line.split_once(' ').unwrap_or((line, ""));
-        let t = parse_seconds(t_text).map_err(|e| err(n, 1, "t_s", format!("{t_text:?}: {e}")))?;
+        let t = parse_seconds(t_text)
+            .map_err(|e| format!("{t_text:?}: {e}"))
+            .and_then(|t| check_time_range(t).map_err(|e| format!("{t_text} {e}")))
+            .map_err(|message| err(n, 1, "t_s", message))?;
         if let Some(prev) = records.last()
             && t < prev.t
         {
@@ -415,6 +463,25 @@ mod tests {
     }
 
     const HEAD: &str = "# trackfuse capture 1\n# source ahrs\n# protocol text\n";
+
+    /// A record without end (300 MB from a repeating byte source) is an
+    /// error at its line after 64 KiB, not memory without end; a time
+    /// stamp beyond the range of `t_s` is an error at its line.
+    #[test]
+    fn an_endless_record_and_a_time_beyond_the_range_are_errors() {
+        use std::io::Read as _;
+        let head = Cursor::new(format!("{HEAD}1.0 data "));
+        let endless = io::BufReader::new(head.chain(io::repeat(b'a').take(300_000_000)));
+        let e = read_capture(endless, Path::new("ahrs.cap")).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "ahrs.cap:4:65537: line longer than 65536 bytes: not a capture record"
+        );
+        assert_eq!(
+            error(&format!("{HEAD}9000000000.5 open\n")),
+            "t.cap:4:1: t_s: 9000000000.5 is outside the accepted range of t_s, [-4000000000, 4000000000] s (about 126 years either side of the epoch)"
+        );
+    }
 
     #[test]
     fn errors_name_the_line_the_column_and_the_field() {

@@ -12,6 +12,18 @@ use std::path::{Path, PathBuf};
 use crate::core::time::{Timestamp, parse_seconds};
 use crate::error::{InputError, Location};
 
+/// The longest line a reader takes, in bytes (its line end not counted).
+/// A row of any of the formats is under 300 bytes; a longer line is not
+/// one (a binary file, `/dev/zero`, a file of one 300 MB line), and reading
+/// it whole would take memory without bound.
+pub const MAX_LINE_BYTES: usize = 65_536;
+
+/// The accepted range of `t_s`, seconds either side of the epoch (about
+/// 126 years: UNIX time to the year 2096). Inside it the difference of any
+/// two time stamps, in nanoseconds, fits an `i64` with room to spare, so no
+/// arithmetic on time stamps can wrap.
+pub const MAX_ABS_T_S: i64 = 4_000_000_000;
+
 /// Reads the data rows of a CSV file with the exact header `columns`.
 #[derive(Debug)]
 pub(crate) struct CsvReader<R, const N: usize> {
@@ -126,8 +138,10 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
                 None => {
                     self.in_place = false;
                     self.buf.clear();
-                    match self.input.read_until(b'\n', &mut self.buf) {
-                        Ok(n) => n,
+                    // The line end may follow the longest line allowed.
+                    match read_line_limited(&mut self.input, &mut self.buf, MAX_LINE_BYTES + 2) {
+                        Ok(Some(n)) => n,
+                        Ok(None) => return Some(Err(self.line_too_long())),
                         Err(e) => return Some(Err(self.read_error(e))),
                     }
                 }
@@ -156,6 +170,11 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
             }
             if end > 0 && bytes[end - 1] == b'\r' {
                 end -= 1;
+            }
+            if end > MAX_LINE_BYTES {
+                // Whole in a large buffer, and still too long.
+                self.line_no -= 1;
+                return Some(Err(self.line_too_long()));
             }
             // A UTF-8 byte order mark (spreadsheets write one) on line 1.
             let start = if self.line_no == 1 && bytes[..end].starts_with(b"\xEF\xBB\xBF") {
@@ -198,6 +217,54 @@ impl<R: BufRead, const N: usize> CsvReader<R, N> {
 
     fn error_at(&self, line: usize, column: usize, field: &str, message: String) -> InputError {
         error_at(&self.path, line, column, field, message)
+    }
+
+    /// The next line is longer than [`MAX_LINE_BYTES`]: an error at it,
+    /// and the end of reading (what follows is no file of this format).
+    fn line_too_long(&mut self) -> InputError {
+        self.done = true;
+        self.in_place = false;
+        self.pending_consume = 0;
+        self.line_no += 1;
+        let message = format!(
+            "line longer than {MAX_LINE_BYTES} bytes: not a row of `{}`; reading stops here",
+            self.columns.join(",")
+        );
+        self.error_at(self.line_no, MAX_LINE_BYTES + 1, "", message)
+    }
+}
+
+/// Appends the next line of `input` to `buf`, its `\n` included, reading
+/// no more than `limit` bytes: `Some(bytes appended)` (0 at the end of the
+/// input; a last line without a line end counts), `None` when `limit`
+/// bytes came without a line end.
+pub(crate) fn read_line_limited<R: BufRead>(
+    input: &mut R,
+    buf: &mut Vec<u8>,
+    limit: usize,
+) -> io::Result<Option<usize>> {
+    let start = buf.len();
+    loop {
+        let avail = match input.fill_buf() {
+            Ok(b) => b,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        };
+        if avail.is_empty() {
+            return Ok(Some(buf.len() - start));
+        }
+        let room = limit - (buf.len() - start);
+        let take = avail.len().min(room);
+        if let Some(i) = memchr::memchr(b'\n', &avail[..take]) {
+            buf.extend_from_slice(&avail[..=i]);
+            input.consume(i + 1);
+            return Ok(Some(buf.len() - start));
+        }
+        buf.extend_from_slice(&avail[..take]);
+        input.consume(take);
+        if buf.len() - start >= limit {
+            return Ok(None);
+        }
     }
 }
 
@@ -286,6 +353,15 @@ pub(crate) fn show(s: &str) -> String {
         Some((i, _)) => format!("{:?}...", &s[..i]),
         None => format!("{s:?}"),
     }
+}
+
+/// Where a row that was read stands in its file: the line and the 1-based
+/// column of each field, for an error found after the row was read (a
+/// sample the engine refuses).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RowPlace<const N: usize> {
+    pub line: usize,
+    pub columns: [usize; N],
 }
 
 /// One data line split into its `N` fields (trimmed), with their positions.
@@ -398,16 +474,31 @@ impl<'a, const N: usize> Row<'a, N> {
         })
     }
 
-    /// Field `i` as a time stamp (decimal seconds, exact to the nanosecond).
+    /// Field `i` as a time stamp (decimal seconds, exact to the
+    /// nanosecond) within [`MAX_ABS_T_S`] of the epoch.
     pub(crate) fn time(&self, i: usize) -> Result<Timestamp, InputError> {
         let s = self.fields[i];
-        parse_seconds(s).map_err(|e| {
+        let t = parse_seconds(s).map_err(|e| {
             if s.is_empty() {
                 self.error(i, "empty; expected a time in seconds".to_string())
             } else {
                 self.error(i, format!("{} is not a time stamp: {e}", show(s)))
             }
-        })
+        })?;
+        check_time_range(t).map_err(|message| self.error(i, format!("{} {message}", show(s))))
+    }
+}
+
+/// `t` if it is within [`MAX_ABS_T_S`] of the epoch, else the rest of a
+/// message ("is outside ...") to follow the value.
+pub(crate) fn check_time_range(t: Timestamp) -> Result<Timestamp, String> {
+    const MAX_ABS_NS: u64 = MAX_ABS_T_S.unsigned_abs() * 1_000_000_000;
+    if t.0.unsigned_abs() <= MAX_ABS_NS {
+        Ok(t)
+    } else {
+        Err(format!(
+            "is outside the accepted range of t_s, [-{MAX_ABS_T_S}, {MAX_ABS_T_S}] s (about 126 years either side of the epoch)"
+        ))
     }
 }
 

@@ -30,9 +30,38 @@ mod truth;
 
 pub use ahrs::{AHRS_COLUMNS, AhrsReader, AhrsWriter};
 pub(crate) use csv::parse_finite_f64;
+pub use csv::{MAX_ABS_T_S, MAX_LINE_BYTES, RowPlace};
 pub use output::{OUTPUT_COLUMNS, OutputWriter};
 pub use tracker::{TRACKER_COLUMNS, TrackerReader, TrackerWriter};
 pub use truth::{TRUTH_COLUMNS, TruthReader, TruthRow, TruthWriter};
+
+/// The largest config, alignment or target file read, bytes (the
+/// annotated `config/trackfuse.toml` is about 12 KB).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// Reads the whole text file at `path`, of at most `max_bytes` bytes
+/// (`/dev/zero` or a FIFO that never ends are refused after that many,
+/// not read into memory without end). `Err` says why not, for a message
+/// that names the file.
+pub fn read_text_bounded(path: &std::path::Path, max_bytes: u64) -> Result<String, String> {
+    use std::io::Read as _;
+    let file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
+    let mut bytes = Vec::new();
+    file.take(max_bytes + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| format!("cannot read: {e}"))?;
+    if bytes.len() as u64 > max_bytes {
+        return Err(format!(
+            "larger than {max_bytes} bytes, the most this file may have: is it the right file?"
+        ));
+    }
+    String::from_utf8(bytes).map_err(|e| {
+        format!(
+            "invalid UTF-8 at byte {}; expected text",
+            e.utf8_error().valid_up_to()
+        )
+    })
+}
 
 #[cfg(test)]
 mod tests {
@@ -468,6 +497,99 @@ mod tests {
                 prop_assert!(TruthReader::new(Cursor::new(&bytes), Path::new("truth.csv")).take(n + 1).count() <= n);
             }
         }
+    }
+
+    /// A line without end (a repeating byte source, 300 MB of it) is an
+    /// error at its line after 64 KiB, and the reader stops: nothing of
+    /// the rest is read, whatever the buffer size.
+    #[test]
+    fn an_endless_line_is_an_error_not_memory() {
+        use std::io::Read as _;
+        for cap in [64, 1 << 16, 1 << 20] {
+            let head = Cursor::new(format!("{A_HEADER}1,0,0,0,0,0,9.8\n"));
+            let endless = head.chain(std::io::repeat(b'7').take(300_000_000));
+            let counted = std::io::BufReader::with_capacity(cap, endless);
+            let mut r = AhrsReader::new(counted, Path::new("A.csv"));
+            assert!(r.next_sample().unwrap().is_ok());
+            let e = r.next_sample().unwrap().unwrap_err().to_string();
+            assert_eq!(
+                e,
+                format!(
+                    "A.csv:3:65537: line longer than 65536 bytes: not a row of `{}`; reading stops here",
+                    AHRS_COLUMNS.join(",")
+                ),
+                "buffer {cap}"
+            );
+            assert!(r.next_sample().is_none());
+        }
+        // The longest line allowed is read (a comment of 65536 bytes).
+        let text = format!(
+            "{A_HEADER}#{}\n1,0,0,0,0,0,9.8\n",
+            "x".repeat(MAX_LINE_BYTES - 1)
+        );
+        let rows = ahrs(&text);
+        assert_eq!(rows.len(), 1);
+        assert!(rows[0].is_ok(), "{rows:?}");
+        // One byte more is not.
+        let text = format!(
+            "{A_HEADER}#{}\r\n1,0,0,0,0,0,9.8\n",
+            "x".repeat(MAX_LINE_BYTES)
+        );
+        assert!(only_error(ahrs(&text)).starts_with("A.csv:2:65537: line longer"));
+        // /dev/zero as a tracker file: the header line is the long one.
+        let zeros = std::io::BufReader::new(std::io::repeat(0).take(10_000_000));
+        let mut r = TrackerReader::new(zeros, Path::new("/dev/zero"), None);
+        assert!(
+            r.next_report()
+                .unwrap()
+                .unwrap_err()
+                .to_string()
+                .starts_with("/dev/zero:1:65537:")
+        );
+        assert!(r.next_report().is_none());
+    }
+
+    #[test]
+    fn time_stamps_outside_their_range_are_errors_at_their_column() {
+        let ok = ahrs(&format!(
+            "{A_HEADER}-4000000000,0,0,0,0,0,9.8\n4000000000,0,0,0,0,0,9.8\n"
+        ));
+        assert!(ok.iter().all(|r| r.is_ok()), "{ok:?}");
+        for t in ["4000000000.000000001", "-9e9", "9223372036.854775807"] {
+            let e = only_error(ahrs(&format!("{A_HEADER} {t},0,0,0,0,0,9.8\n")));
+            assert_eq!(
+                e,
+                format!(
+                    "A.csv:2:2: t_s: \"{t}\" is outside the accepted range of t_s, [-{MAX_ABS_T_S}, {MAX_ABS_T_S}] s (about 126 years either side of the epoch)"
+                )
+            );
+        }
+        let e = only_error(tracker(&format!(
+            "{T_HEADER}1,0,0,0,ok\n9000000001,0,0,0,ok\n"
+        )));
+        assert!(
+            e.starts_with("T.csv:3:1: t_s: \"9000000001\" is outside"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn whole_file_reads_are_bounded() {
+        let e = read_text_bounded(Path::new("/dev/zero"), 1 << 20).unwrap_err();
+        assert!(e.contains("larger than 1048576 bytes"), "{e}");
+        let dir = std::env::temp_dir().join(format!("trackfuse-files-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("exact.toml");
+        std::fs::write(&f, "x".repeat(1000)).unwrap();
+        assert_eq!(read_text_bounded(&f, 1000).unwrap().len(), 1000);
+        assert!(read_text_bounded(&f, 999).is_err());
+        std::fs::write(&f, b"\xff\xfe").unwrap();
+        assert!(
+            read_text_bounded(&f, 1000)
+                .unwrap_err()
+                .contains("invalid UTF-8")
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
