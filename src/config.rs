@@ -46,6 +46,320 @@ pub const MAX_SUBSCRIBERS: usize = 4096;
 pub const ROTATION_TOLERANCE: f64 = 1e-5;
 
 // ---------------------------------------------------------------------------
+// The range of every numeric key.
+// ---------------------------------------------------------------------------
+
+/// The documented range of a number (a config key's, a command-line
+/// flag's): finite and between `min` and `max`, both included unless
+/// `open`. A range is there so that every value accepted also runs: no
+/// conversion to nanoseconds or to a `Duration` can overflow inside it, and
+/// it leaves out what no device reports and no filter can use (a noise of
+/// 1e300, a lease of 1e-300 s), not unusual devices.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bounds {
+    pub min: f64,
+    /// `f64::INFINITY` for "at least `min`".
+    pub max: f64,
+    /// Both ends excluded: `(min, max)` (the latitude's poles).
+    pub open: bool,
+    /// Unit after the range in messages ("s", "Hz"; "" for none).
+    pub unit: &'static str,
+}
+
+impl Bounds {
+    /// `[min, max]`.
+    pub const fn closed(min: f64, max: f64, unit: &'static str) -> Self {
+        Self {
+            min,
+            max,
+            open: false,
+            unit,
+        }
+    }
+
+    /// `(min, max)`.
+    pub const fn open(min: f64, max: f64, unit: &'static str) -> Self {
+        Self {
+            min,
+            max,
+            open: true,
+            unit,
+        }
+    }
+
+    /// `min` or more.
+    pub const fn at_least(min: f64, unit: &'static str) -> Self {
+        Self::closed(min, f64::INFINITY, unit)
+    }
+
+    /// Whether `x` is finite and inside.
+    pub fn contains(&self, x: f64) -> bool {
+        x.is_finite()
+            && if self.open {
+                x > self.min && x < self.max
+            } else {
+                x >= self.min && x <= self.max
+            }
+    }
+
+    /// The interval as the docs write it: `[0.001, 3600]`, `(-90, 90)`,
+    /// `at least 0`.
+    pub fn interval(&self) -> String {
+        if self.max == f64::INFINITY {
+            format!("at least {}", self.min)
+        } else if self.open {
+            format!("({}, {})", self.min, self.max)
+        } else {
+            format!("[{}, {}]", self.min, self.max)
+        }
+    }
+
+    /// The interval with its unit: `[0.001, 3600] s`.
+    pub fn describe(&self) -> String {
+        if self.unit.is_empty() {
+            self.interval()
+        } else {
+            format!("{} {}", self.interval(), self.unit)
+        }
+    }
+}
+
+/// A numeric config key and its range. Every key is one constant of
+/// [`ranges`], listed in [`ranges::ALL`]; validation takes its range from
+/// there, and tests check `config/trackfuse.toml` and the docs against it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyRange {
+    /// The dotted key, `fusion.gate_sigma`.
+    pub key: &'static str,
+    /// What the value is, for "expected {what} in {range}": "a time".
+    pub what: &'static str,
+    pub bounds: Bounds,
+}
+
+impl KeyRange {
+    /// The message for a value outside the range.
+    pub fn out_of_range(&self, value: impl fmt::Display) -> String {
+        format!(
+            "{value} is out of range; expected {} in {}",
+            self.what,
+            self.bounds.describe()
+        )
+    }
+}
+
+/// The range of every numeric key, one constant a key. A new key gets a
+/// constant here and in [`ranges::ALL`], is read with [`Checker::real`] or
+/// [`Checker::integer`], and has its range written next to it in
+/// `config/trackfuse.toml` and in its docs table (tests check both).
+pub mod ranges {
+    use super::{Bounds, KeyRange};
+
+    const fn key(key: &'static str, what: &'static str, bounds: Bounds) -> KeyRange {
+        KeyRange { key, what, bounds }
+    }
+
+    // Durations: at least 1 ms where zero would make no sense, at most an
+    // hour or a day, so that every one converts to nanoseconds exactly.
+    const SECONDS: Bounds = Bounds::closed(0.001, 3600.0, "s");
+    const DELAY_MS: Bounds = Bounds::closed(0.0, 10_000.0, "ms");
+
+    pub const SITE_LATITUDE_DEG: KeyRange = key(
+        "site.latitude_deg",
+        "a latitude",
+        Bounds::open(-90.0, 90.0, "deg"),
+    );
+    pub const SITE_HEIGHT_M: KeyRange = key(
+        "site.height_m",
+        "a height",
+        Bounds::closed(-1000.0, 10_000.0, "m"),
+    );
+    pub const SITE_GRAVITY_MPS2: KeyRange = key(
+        "site.gravity_mps2",
+        "a local gravity",
+        Bounds::closed(9.7, 9.9, "m/s^2"),
+    );
+    pub const FUSION_MAX_DEAD_RECKONING_S: KeyRange =
+        key("fusion.max_dead_reckoning_s", "a time", SECONDS);
+    /// Each of the three components.
+    pub const FUSION_LEVER_ARM_M: KeyRange = key(
+        "fusion.lever_arm_m",
+        "each component",
+        Bounds::closed(-100.0, 100.0, "m"),
+    );
+    pub const FUSION_TRACKER_NOISE_UM: KeyRange = key(
+        "fusion.tracker_noise_um",
+        "a noise",
+        Bounds::closed(0.01, 100_000.0, "um"),
+    );
+    pub const FUSION_TRACKER_NOISE_UM_PER_M: KeyRange = key(
+        "fusion.tracker_noise_um_per_m",
+        "a noise",
+        Bounds::closed(0.0, 1000.0, "um/m"),
+    );
+    pub const FUSION_ACCEL_NOISE_UG_PER_RTHZ: KeyRange = key(
+        "fusion.accel_noise_ug_per_rthz",
+        "a noise density",
+        Bounds::closed(0.01, 100_000.0, "ug/sqrt(Hz)"),
+    );
+    pub const FUSION_ATTITUDE_NOISE_DEG: KeyRange = key(
+        "fusion.attitude_noise_deg",
+        "an angle",
+        Bounds::closed(0.000_001, 10.0, "deg"),
+    );
+    pub const FUSION_ACCEL_BIAS_MG: KeyRange = key(
+        "fusion.accel_bias_mg",
+        "an acceleration",
+        Bounds::closed(0.001, 1000.0, "mg"),
+    );
+    pub const FUSION_ACCEL_BIAS_WALK_UG_PER_RTS: KeyRange = key(
+        "fusion.accel_bias_walk_ug_per_rts",
+        "a random walk",
+        Bounds::closed(0.001, 100_000.0, "ug/sqrt(s)"),
+    );
+    pub const FUSION_TILT_WANDER_DEG: KeyRange = key(
+        "fusion.tilt_wander_deg",
+        "an angle",
+        Bounds::closed(0.000_001, 10.0, "deg"),
+    );
+    pub const FUSION_TILT_WANDER_TIME_S: KeyRange = key(
+        "fusion.tilt_wander_time_s",
+        "a time",
+        Bounds::closed(0.1, 1_000_000.0, "s"),
+    );
+    pub const FUSION_INITIAL_VELOCITY_SIGMA_MPS: KeyRange = key(
+        "fusion.initial_velocity_sigma_mps",
+        "a speed",
+        Bounds::closed(0.001, 100.0, "m/s"),
+    );
+    pub const FUSION_GATE_SIGMA: KeyRange = key(
+        "fusion.gate_sigma",
+        "a Mahalanobis distance",
+        Bounds::closed(1.0, 1000.0, ""),
+    );
+    pub const FUSION_REJECT_RESET_S: KeyRange = key("fusion.reject_reset_s", "a time", SECONDS);
+    pub const TRACKER_TIMEOUT_MS: KeyRange = key(
+        "tracker.timeout_ms",
+        "a time",
+        Bounds::closed(1.0, 60_000.0, "ms"),
+    );
+    pub const TRACKER_LATENCY_MS: KeyRange = key("tracker.latency_ms", "a delay", DELAY_MS);
+    pub const AHRS_BAUD: KeyRange = key(
+        "ahrs.baud",
+        "a baud rate",
+        Bounds::closed(50.0, 12_000_000.0, ""),
+    );
+    pub const AHRS_LATENCY_MS: KeyRange = key("ahrs.latency_ms", "a delay", DELAY_MS);
+    pub const OUTPUT_RATE_HZ: KeyRange = key(
+        "output.rate_hz",
+        "a rate",
+        Bounds::closed(0.1, 10_000.0, "Hz"),
+    );
+    pub const OUTPUT_LEASE_S: KeyRange = key(
+        "output.lease_s",
+        "a time",
+        Bounds::closed(1.0, 86_400.0, "s"),
+    );
+    pub const OUTPUT_MAX_SUBSCRIBERS: KeyRange = key(
+        "output.max_subscribers",
+        "an integer",
+        Bounds::closed(1.0, super::MAX_SUBSCRIBERS as f64, ""),
+    );
+    pub const OUTPUT_MULTICAST_TTL: KeyRange = key(
+        "output.multicast_ttl",
+        "an integer",
+        Bounds::closed(1.0, 255.0, ""),
+    );
+    pub const SIMULATOR_SEED: KeyRange =
+        key("simulator.seed", "an integer", Bounds::at_least(0.0, ""));
+    /// The simulated devices' rates, also `simulate --serve`'s flags.
+    pub const SIMULATOR_RATE: Bounds = Bounds::closed(1.0, 2000.0, "Hz");
+    pub const SIMULATOR_AHRS_RATE_HZ: KeyRange =
+        key("simulator.ahrs_rate_hz", "a rate", SIMULATOR_RATE);
+    pub const SIMULATOR_TRACKER_RATE_HZ: KeyRange =
+        key("simulator.tracker_rate_hz", "a rate", SIMULATOR_RATE);
+    pub const MQTT_RATE_HZ: KeyRange =
+        key("mqtt.rate_hz", "a rate", Bounds::closed(0.1, 100.0, "Hz"));
+    /// `x_m` and `y_m` of `map_transform`.
+    pub const MQTT_MAP_TRANSFORM_XY: KeyRange = key(
+        "mqtt.map_transform",
+        "x_m and y_m each",
+        Bounds::closed(-1_000_000.0, 1_000_000.0, "m"),
+    );
+    /// `theta_deg` of `map_transform`.
+    pub const MQTT_MAP_TRANSFORM_THETA: KeyRange = key(
+        "mqtt.map_transform",
+        "theta_deg",
+        Bounds::closed(-360.0, 360.0, "deg"),
+    );
+
+    /// Every numeric key of the config (the rotations `alignment.c_g_n`
+    /// and `ahrs.mounting` are checked as rotations instead).
+    pub const ALL: &[KeyRange] = &[
+        SITE_LATITUDE_DEG,
+        SITE_HEIGHT_M,
+        SITE_GRAVITY_MPS2,
+        FUSION_MAX_DEAD_RECKONING_S,
+        FUSION_LEVER_ARM_M,
+        FUSION_TRACKER_NOISE_UM,
+        FUSION_TRACKER_NOISE_UM_PER_M,
+        FUSION_ACCEL_NOISE_UG_PER_RTHZ,
+        FUSION_ATTITUDE_NOISE_DEG,
+        FUSION_ACCEL_BIAS_MG,
+        FUSION_ACCEL_BIAS_WALK_UG_PER_RTS,
+        FUSION_TILT_WANDER_DEG,
+        FUSION_TILT_WANDER_TIME_S,
+        FUSION_INITIAL_VELOCITY_SIGMA_MPS,
+        FUSION_GATE_SIGMA,
+        FUSION_REJECT_RESET_S,
+        TRACKER_TIMEOUT_MS,
+        TRACKER_LATENCY_MS,
+        AHRS_BAUD,
+        AHRS_LATENCY_MS,
+        OUTPUT_RATE_HZ,
+        OUTPUT_LEASE_S,
+        OUTPUT_MAX_SUBSCRIBERS,
+        OUTPUT_MULTICAST_TTL,
+        SIMULATOR_SEED,
+        SIMULATOR_AHRS_RATE_HZ,
+        SIMULATOR_TRACKER_RATE_HZ,
+        MQTT_RATE_HZ,
+        MQTT_MAP_TRANSFORM_XY,
+        MQTT_MAP_TRANSFORM_THETA,
+    ];
+}
+
+/// Two to the 63rd: the first magnitude that does not fit an `i64`.
+const TWO_POW_63: f64 = 9_223_372_036_854_775_808.0;
+
+/// `seconds` in whole nanoseconds (rounded), `None` when not finite or
+/// beyond what an `i64` of nanoseconds holds (292 years).
+pub fn nanos_from_secs(seconds: f64) -> Option<i64> {
+    whole_nanos(seconds * 1e9)
+}
+
+/// `ms` milliseconds in whole nanoseconds, as [`nanos_from_secs`].
+pub fn nanos_from_ms(ms: f64) -> Option<i64> {
+    whole_nanos(ms * 1e6)
+}
+
+fn whole_nanos(ns: f64) -> Option<i64> {
+    let ns = ns.round();
+    // The range check makes the `as` exact: no saturation can hide.
+    (ns.is_finite() && (-TWO_POW_63..TWO_POW_63).contains(&ns)).then_some(ns as i64)
+}
+
+/// The period of a rate, `1 / rate_hz`; `None` unless the rate is positive
+/// and finite and its period a nonzero `Duration`.
+pub fn period_of_rate(rate_hz: f64) -> Option<std::time::Duration> {
+    if !(rate_hz.is_finite() && rate_hz > 0.0) {
+        return None;
+    }
+    std::time::Duration::try_from_secs_f64(1.0 / rate_hz)
+        .ok()
+        .filter(|d| !d.is_zero())
+}
+
+// ---------------------------------------------------------------------------
 // The validated configuration.
 // ---------------------------------------------------------------------------
 
@@ -637,11 +951,41 @@ pub fn parse(text: &str, path: &Path) -> Result<Config, Vec<InputError>> {
 }
 
 impl Config {
-    /// The engine's configuration in SI units.
+    /// The engine's configuration in SI units. The time keys of a
+    /// validated config convert to nanoseconds exactly (their ranges see to
+    /// it); [`Config::try_engine_config`] says so for any other.
     pub fn engine_config(&self) -> EngineConfig {
+        self.engine_config_and_overflow().0
+    }
+
+    /// [`Config::engine_config`], or the key whose time does not convert
+    /// to nanoseconds (only a config built in code, never a validated one).
+    pub fn try_engine_config(&self) -> Result<EngineConfig, String> {
+        match self.engine_config_and_overflow() {
+            (cfg, None) => Ok(cfg),
+            (_, Some(key)) => Err(format!(
+                "{key} does not convert to nanoseconds (expected {})",
+                ranges::ALL
+                    .iter()
+                    .find(|r| r.key == key)
+                    .map_or_else(String::new, |r| r.bounds.describe())
+            )),
+        }
+    }
+
+    /// The engine config, times that do not convert set to `i64::MAX`
+    /// (the longest), and the first key that did not.
+    fn engine_config_and_overflow(&self) -> (EngineConfig, Option<&'static str>) {
         let f = &self.fusion;
         let micro_g = 1e-6 * STANDARD_GRAVITY;
-        EngineConfig {
+        let mut overflow = None;
+        let mut ns = |key: &'static str, converted: Option<i64>| {
+            converted.unwrap_or_else(|| {
+                overflow.get_or_insert(key);
+                i64::MAX
+            })
+        };
+        let cfg = EngineConfig {
             earth: Earth::new(
                 self.site.latitude_deg.to_radians(),
                 self.site.height_m,
@@ -649,12 +993,21 @@ impl Config {
             ),
             c_g_n: self.alignment.c_g_n,
             lever_arm_b: f.lever_arm_m,
-            tracker_timeout_ns: (self.tracker.timeout_ms * 1e6).round() as i64,
-            max_dead_reckoning_ns: secs_to_ns(f.max_dead_reckoning_s),
+            tracker_timeout_ns: ns(
+                ranges::TRACKER_TIMEOUT_MS.key,
+                nanos_from_ms(self.tracker.timeout_ms),
+            ),
+            max_dead_reckoning_ns: ns(
+                ranges::FUSION_MAX_DEAD_RECKONING_S.key,
+                nanos_from_secs(f.max_dead_reckoning_s),
+            ),
             tracker_noise_m: f.tracker_noise_um * 1e-6,
             tracker_noise_per_m: f.tracker_noise_um_per_m * 1e-6,
             gate: f.gate_sigma,
-            reject_reset_ns: secs_to_ns(f.reject_reset_s),
+            reject_reset_ns: ns(
+                ranges::FUSION_REJECT_RESET_S.key,
+                nanos_from_secs(f.reject_reset_s),
+            ),
             noise: NoiseModel {
                 accel_density: f.accel_noise_ug_per_rthz * micro_g,
                 attitude_white: f.attitude_noise_deg.to_radians(),
@@ -664,14 +1017,9 @@ impl Config {
                 tilt_time: f.tilt_wander_time_s,
                 velocity_initial: f.initial_velocity_sigma_mps,
             },
-        }
+        };
+        (cfg, overflow)
     }
-}
-
-/// Seconds to whole nanoseconds (`as` saturates; validated values are far
-/// from the limits).
-fn secs_to_ns(s: f64) -> i64 {
-    (s * 1e9).round() as i64
 }
 
 /// The serde mirror of the file: what the user wrote, with its spans.
@@ -878,46 +1226,48 @@ impl<'a> Checker<'a> {
         });
     }
 
-    /// A number: the default when absent, else checked by `ok`;
-    /// `expected` completes "expected ..." in the message.
-    fn number(
-        &mut self,
-        v: &Option<Spanned<f64>>,
-        field: &str,
-        default: f64,
-        ok: impl Fn(f64) -> bool,
-        expected: &str,
-    ) -> f64 {
+    /// A number key: the default when absent, else checked against its
+    /// range (an error names the value as written).
+    fn real(&mut self, v: &Option<Spanned<f64>>, range: &KeyRange, default: f64) -> f64 {
+        match v {
+            None => default,
+            Some(s) => self.in_range(s, range),
+        }
+    }
+
+    /// A number that is there, checked against its range; returned as it
+    /// is (a config with errors is never returned, so nothing uses it).
+    fn in_range(&mut self, s: &Spanned<f64>, range: &KeyRange) -> f64 {
+        let x = *s.get_ref();
+        if !range.bounds.contains(x) {
+            self.out_of_range(s.span(), range);
+        }
+        x
+    }
+
+    /// An integer key: the default when absent or out of range (then with
+    /// an error).
+    fn integer(&mut self, v: &Option<Spanned<i64>>, range: &KeyRange, default: i64) -> i64 {
         match v {
             None => default,
             Some(s) => {
                 let x = *s.get_ref();
-                if !(x.is_finite() && ok(x)) {
-                    self.push(
-                        s.span(),
-                        field,
-                        format!("{x} is out of range; expected {expected}"),
-                    );
+                // Exact: every integer range is far inside 2^53.
+                if range.bounds.contains(x as f64) {
+                    x
+                } else {
+                    self.out_of_range(s.span(), range);
+                    default
                 }
-                x
             }
         }
     }
 
-    /// A positive, finite number.
-    fn positive(&mut self, v: &Option<Spanned<f64>>, field: &str, default: f64, what: &str) -> f64 {
-        self.number(v, field, default, |x| x > 0.0, &format!("{what} > 0"))
-    }
-
-    /// A non-negative, finite number.
-    fn non_negative(
-        &mut self,
-        v: &Option<Spanned<f64>>,
-        field: &str,
-        default: f64,
-        what: &str,
-    ) -> f64 {
-        self.number(v, field, default, |x| x >= 0.0, &format!("{what} >= 0"))
+    fn out_of_range(&mut self, span: Range<usize>, range: &KeyRange) {
+        // The value as the file has it: `1e-300`, not 300 zeros.
+        let written = self.text.get(span.clone()).unwrap_or("the value").trim();
+        let message = range.out_of_range(written);
+        self.push(span, range.key, message);
     }
 
     /// A 3x3 proper rotation, projected onto the nearest exact one.
@@ -1034,29 +1384,12 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
 
     // [site]
     let s = &raw.site;
-    let latitude_deg = *s.latitude_deg.get_ref();
-    if !(latitude_deg.is_finite() && latitude_deg > -90.0 && latitude_deg < 90.0) {
-        c.push(
-            s.latitude_deg.span(),
-            "site.latitude_deg",
-            format!("{latitude_deg} is out of range; expected a latitude in (-90, 90) degrees"),
-        );
-    }
-    let height_m = c.number(
-        &s.height_m,
-        "site.height_m",
-        0.0,
-        |_| true,
-        "a finite height in metres",
-    );
-    let gravity_mps2 = s.gravity_mps2.as_ref().map(|g| *g.get_ref());
-    c.number(
-        &s.gravity_mps2,
-        "site.gravity_mps2",
-        0.0,
-        |g| (9.7..=9.9).contains(&g),
-        "a local gravity in [9.7, 9.9] m/s^2",
-    );
+    let latitude_deg = c.in_range(&s.latitude_deg, &ranges::SITE_LATITUDE_DEG);
+    let height_m = c.real(&s.height_m, &ranges::SITE_HEIGHT_M, 0.0);
+    let gravity_mps2 = s
+        .gravity_mps2
+        .as_ref()
+        .map(|g| c.in_range(g, &ranges::SITE_GRAVITY_MPS2));
     let site = SiteConfig {
         latitude_deg,
         height_m,
@@ -1073,94 +1406,82 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
         None => d.lever_arm_m,
         Some(v) => {
             let xs = v.get_ref();
-            if xs.len() == 3 && xs.iter().all(|x| x.is_finite()) {
-                Vector3::new(xs[0], xs[1], xs[2])
-            } else {
+            let range = &ranges::FUSION_LEVER_ARM_M;
+            if xs.len() != 3 {
                 c.push(
                     v.span(),
-                    "fusion.lever_arm_m",
+                    range.key,
                     format!(
-                        "expected 3 finite numbers [x, y, z] in metres; found {} numbers",
+                        "expected 3 numbers [x, y, z] in metres; found {} numbers",
                         xs.len()
                     ),
                 );
                 d.lever_arm_m
+            } else if let Some(x) = xs.iter().find(|x| !range.bounds.contains(**x)) {
+                c.push(v.span(), range.key, range.out_of_range(format!("{x:?}")));
+                d.lever_arm_m
+            } else {
+                Vector3::new(xs[0], xs[1], xs[2])
             }
         }
     };
     let fusion = FusionConfig {
-        max_dead_reckoning_s: c.positive(
+        max_dead_reckoning_s: c.real(
             &f.max_dead_reckoning_s,
-            "fusion.max_dead_reckoning_s",
+            &ranges::FUSION_MAX_DEAD_RECKONING_S,
             d.max_dead_reckoning_s,
-            "a time in seconds",
         ),
         lever_arm_m,
-        tracker_noise_um: c.positive(
+        tracker_noise_um: c.real(
             &f.tracker_noise_um,
-            "fusion.tracker_noise_um",
+            &ranges::FUSION_TRACKER_NOISE_UM,
             d.tracker_noise_um,
-            "a noise in micrometres",
         ),
-        tracker_noise_um_per_m: c.non_negative(
+        tracker_noise_um_per_m: c.real(
             &f.tracker_noise_um_per_m,
-            "fusion.tracker_noise_um_per_m",
+            &ranges::FUSION_TRACKER_NOISE_UM_PER_M,
             d.tracker_noise_um_per_m,
-            "a noise in micrometres per metre",
         ),
-        accel_noise_ug_per_rthz: c.positive(
+        accel_noise_ug_per_rthz: c.real(
             &f.accel_noise_ug_per_rthz,
-            "fusion.accel_noise_ug_per_rthz",
+            &ranges::FUSION_ACCEL_NOISE_UG_PER_RTHZ,
             d.accel_noise_ug_per_rthz,
-            "a noise density in ug/sqrt(Hz)",
         ),
-        attitude_noise_deg: c.positive(
+        attitude_noise_deg: c.real(
             &f.attitude_noise_deg,
-            "fusion.attitude_noise_deg",
+            &ranges::FUSION_ATTITUDE_NOISE_DEG,
             d.attitude_noise_deg,
-            "an angle in degrees",
         ),
-        accel_bias_mg: c.positive(
+        accel_bias_mg: c.real(
             &f.accel_bias_mg,
-            "fusion.accel_bias_mg",
+            &ranges::FUSION_ACCEL_BIAS_MG,
             d.accel_bias_mg,
-            "an acceleration in mg",
         ),
-        accel_bias_walk_ug_per_rts: c.positive(
+        accel_bias_walk_ug_per_rts: c.real(
             &f.accel_bias_walk_ug_per_rts,
-            "fusion.accel_bias_walk_ug_per_rts",
+            &ranges::FUSION_ACCEL_BIAS_WALK_UG_PER_RTS,
             d.accel_bias_walk_ug_per_rts,
-            "a random walk in ug/sqrt(s)",
         ),
-        tilt_wander_deg: c.positive(
+        tilt_wander_deg: c.real(
             &f.tilt_wander_deg,
-            "fusion.tilt_wander_deg",
+            &ranges::FUSION_TILT_WANDER_DEG,
             d.tilt_wander_deg,
-            "an angle in degrees",
         ),
-        tilt_wander_time_s: c.positive(
+        tilt_wander_time_s: c.real(
             &f.tilt_wander_time_s,
-            "fusion.tilt_wander_time_s",
+            &ranges::FUSION_TILT_WANDER_TIME_S,
             d.tilt_wander_time_s,
-            "a time in seconds",
         ),
-        initial_velocity_sigma_mps: c.positive(
+        initial_velocity_sigma_mps: c.real(
             &f.initial_velocity_sigma_mps,
-            "fusion.initial_velocity_sigma_mps",
+            &ranges::FUSION_INITIAL_VELOCITY_SIGMA_MPS,
             d.initial_velocity_sigma_mps,
-            "a speed in m/s",
         ),
-        gate_sigma: c.positive(
-            &f.gate_sigma,
-            "fusion.gate_sigma",
-            d.gate_sigma,
-            "a Mahalanobis distance",
-        ),
-        reject_reset_s: c.positive(
+        gate_sigma: c.real(&f.gate_sigma, &ranges::FUSION_GATE_SIGMA, d.gate_sigma),
+        reject_reset_s: c.real(
             &f.reject_reset_s,
-            "fusion.reject_reset_s",
+            &ranges::FUSION_REJECT_RESET_S,
             d.reject_reset_s,
-            "a time in seconds",
         ),
     };
 
@@ -1203,18 +1524,8 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
         connect,
         protocol,
         unit,
-        timeout_ms: c.positive(
-            &t.timeout_ms,
-            "tracker.timeout_ms",
-            d.timeout_ms,
-            "a time in milliseconds",
-        ),
-        latency_ms: c.non_negative(
-            &t.latency_ms,
-            "tracker.latency_ms",
-            d.latency_ms,
-            "a delay in milliseconds",
-        ),
+        timeout_ms: c.real(&t.timeout_ms, &ranges::TRACKER_TIMEOUT_MS, d.timeout_ms),
+        latency_ms: c.real(&t.latency_ms, &ranges::TRACKER_LATENCY_MS, d.latency_ms),
     };
 
     // [ahrs]
@@ -1233,20 +1544,8 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
             PathBuf::from(v.get_ref())
         }
     };
-    let baud = match &a.baud {
-        None => d.baud,
-        Some(v) => match u32::try_from(*v.get_ref()) {
-            Ok(b) if b > 0 => b,
-            _ => {
-                c.push(
-                    v.span(),
-                    "ahrs.baud",
-                    format!("{} is out of range; expected a baud rate > 0", v.get_ref()),
-                );
-                d.baud
-            }
-        },
-    };
+    let baud =
+        u32::try_from(c.integer(&a.baud, &ranges::AHRS_BAUD, d.baud.into())).unwrap_or(d.baud);
     let protocol = match &a.protocol {
         None => d.protocol,
         Some(v) => AhrsProtocol::from_name(v.get_ref()).unwrap_or_else(|| {
@@ -1287,12 +1586,7 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
         device,
         baud,
         protocol,
-        latency_ms: c.non_negative(
-            &a.latency_ms,
-            "ahrs.latency_ms",
-            d.latency_ms,
-            "a delay in milliseconds",
-        ),
+        latency_ms: c.real(&a.latency_ms, &ranges::AHRS_LATENCY_MS, d.latency_ms),
         mounting,
     };
 
@@ -1304,24 +1598,13 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
         .as_ref()
         .and_then(|v| c.socket_addr(v, "output.listen"))
         .unwrap_or(d.listen);
-    let max_subscribers = match &o.max_subscribers {
-        None => d.max_subscribers,
-        Some(v) => match usize::try_from(*v.get_ref()) {
-            // The subscription table is reserved up front: bound it.
-            Ok(n) if (1..=MAX_SUBSCRIBERS).contains(&n) => n,
-            _ => {
-                c.push(
-                    v.span(),
-                    "output.max_subscribers",
-                    format!(
-                        "{} is out of range; expected an integer from 1 to {MAX_SUBSCRIBERS}",
-                        v.get_ref()
-                    ),
-                );
-                d.max_subscribers
-            }
-        },
-    };
+    // The subscription table is reserved up front: its range bounds it.
+    let max_subscribers = usize::try_from(c.integer(
+        &o.max_subscribers,
+        &ranges::OUTPUT_MAX_SUBSCRIBERS,
+        d.max_subscribers as i64,
+    ))
+    .unwrap_or(d.max_subscribers);
     let allow = match &o.allow {
         None => d.allow.clone(),
         Some(list) => list
@@ -1341,26 +1624,18 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
     };
     let output = OutputConfig {
         listen,
-        rate_hz: c.positive(&o.rate_hz, "output.rate_hz", d.rate_hz, "a rate in Hz"),
-        lease_s: c.positive(&o.lease_s, "output.lease_s", d.lease_s, "a time in seconds"),
+        rate_hz: c.real(&o.rate_hz, &ranges::OUTPUT_RATE_HZ, d.rate_hz),
+        lease_s: c.real(&o.lease_s, &ranges::OUTPUT_LEASE_S, d.lease_s),
         max_subscribers,
         allow,
         destinations: c.socket_addrs(&o.destinations, "output.destinations"),
         sick_destinations: c.socket_addrs(&o.sick_destinations, "output.sick_destinations"),
-        multicast_ttl: match &o.multicast_ttl {
-            None => d.multicast_ttl,
-            Some(v) => match u32::try_from(*v.get_ref()) {
-                Ok(n) if (1..=255).contains(&n) => n,
-                _ => {
-                    c.push(
-                        v.span(),
-                        "output.multicast_ttl",
-                        format!("{} is out of range; expected an integer from 1 to 255", v.get_ref()),
-                    );
-                    d.multicast_ttl
-                }
-            },
-        },
+        multicast_ttl: u32::try_from(c.integer(
+            &o.multicast_ttl,
+            &ranges::OUTPUT_MULTICAST_TTL,
+            d.multicast_ttl.into(),
+        ))
+        .unwrap_or(d.multicast_ttl),
         multicast_interface: o.multicast_interface.as_ref().and_then(|v| {
             match v.get_ref().trim().parse::<Ipv4Addr>() {
                 Ok(a) => Some(a),
@@ -1430,33 +1705,20 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
                 name.to_string()
             }
         };
-        let seed = match &sim.seed {
-            None => d.seed,
-            Some(v) => u64::try_from(*v.get_ref()).unwrap_or_else(|_| {
-                c.push(
-                    v.span(),
-                    "simulator.seed",
-                    format!("{} is out of range; expected an integer >= 0", v.get_ref()),
-                );
-                d.seed
-            }),
-        };
-        let rate = |c: &mut Checker<'_>, v: &Option<Spanned<f64>>, field: &str| {
-            v.as_ref().map(|_| {
-                c.number(
-                    v,
-                    field,
-                    0.0,
-                    |x| (1.0..=2000.0).contains(&x),
-                    "a rate from 1 to 2000 Hz",
-                )
-            })
-        };
+        // The default seed is 1: it fits an i64.
+        let seed = u64::try_from(c.integer(&sim.seed, &ranges::SIMULATOR_SEED, d.seed as i64))
+            .unwrap_or(d.seed);
         SimulatorConfig {
             scenario,
             seed,
-            ahrs_rate_hz: rate(&mut c, &sim.ahrs_rate_hz, "simulator.ahrs_rate_hz"),
-            tracker_rate_hz: rate(&mut c, &sim.tracker_rate_hz, "simulator.tracker_rate_hz"),
+            ahrs_rate_hz: sim
+                .ahrs_rate_hz
+                .as_ref()
+                .map(|v| c.in_range(v, &ranges::SIMULATOR_AHRS_RATE_HZ)),
+            tracker_rate_hz: sim
+                .tracker_rate_hz
+                .as_ref()
+                .map(|v| c.in_range(v, &ranges::SIMULATOR_TRACKER_RATE_HZ)),
             looping: sim.looping.unwrap_or(d.looping),
         }
     });
@@ -1617,17 +1879,15 @@ fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> Mq
             crate::vda5050::Version::default()
         }),
     };
-    let rate_hz = c.number(
-        &raw.rate_hz,
-        "mqtt.rate_hz",
-        10.0,
-        |x| x > 0.0 && x <= 100.0,
-        "a rate in (0, 100] Hz",
-    );
+    let rate_hz = c.real(&raw.rate_hz, &ranges::MQTT_RATE_HZ, 10.0);
     let map_transform = match &raw.map_transform {
         None => crate::vda5050::MapTransform::default(),
         Some(v) => match v.get_ref().as_slice() {
-            &[x_m, y_m, theta_deg] if [x_m, y_m, theta_deg].iter().all(|x| x.is_finite()) => {
+            &[x_m, y_m, theta_deg]
+                if ranges::MQTT_MAP_TRANSFORM_XY.bounds.contains(x_m)
+                    && ranges::MQTT_MAP_TRANSFORM_XY.bounds.contains(y_m)
+                    && ranges::MQTT_MAP_TRANSFORM_THETA.bounds.contains(theta_deg) =>
+            {
                 crate::vda5050::MapTransform {
                     x_m,
                     y_m,
@@ -1635,7 +1895,15 @@ fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> Mq
                 }
             }
             other => {
-                c.push(v.span(), "mqtt.map_transform", format!("{other:?} is not a transform; expected [x_m, y_m, theta_deg], three finite numbers (n's origin and x axis in the map frame)"));
+                c.push(
+                    v.span(),
+                    "mqtt.map_transform",
+                    format!(
+                        "{other:?} is not a transform; expected [x_m, y_m, theta_deg] (n's origin and x axis in the map frame), x_m and y_m in {}, theta_deg in {}",
+                        ranges::MQTT_MAP_TRANSFORM_XY.bounds.describe(),
+                        ranges::MQTT_MAP_TRANSFORM_THETA.bounds.describe()
+                    ),
+                );
                 crate::vda5050::MapTransform::default()
             }
         },
@@ -2715,7 +2983,15 @@ destinations = ["1.2.3.4"]
         assert_eq!(found, expected, "{errs:#?}");
         assert_eq!(
             errs[0].to_string(),
-            "test.toml:2:16: site.latitude_deg: 95 is out of range; expected a latitude in (-90, 90) degrees"
+            "test.toml:2:16: site.latitude_deg: 95 is out of range; expected a latitude in (-90, 90) deg"
+        );
+        // The value as written, not as a float prints.
+        assert!(
+            errs[8].to_string().ends_with(
+                "fusion.tilt_wander_time_s: nan is out of range; expected a time in [0.1, 1000000] s"
+            ),
+            "{}",
+            errs[8]
         );
         assert!(errs[19].location.column < errs[20].location.column);
         assert!(
@@ -3142,5 +3418,266 @@ destinations = ["1.2.3.4"]
         let fields: Vec<_> = e.iter().map(|e| e.field.as_str()).collect();
         assert_eq!(fields, ["mqtt.tls_cert", "mqtt.tls_ca"], "{e:#?}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A valid config (every section, `[mqtt]` with its required keys)
+    /// with `key = value` set; and the line it is on.
+    fn config_with(key: &str, value: &str) -> (String, usize) {
+        let (section, name) = key.split_once('.').unwrap();
+        let mut sections: Vec<(&str, Vec<String>)> = vec![
+            ("site", vec!["latitude_deg = 39.1".into()]),
+            (
+                "alignment",
+                vec!["c_g_n = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]".into()],
+            ),
+            ("fusion", vec![]),
+            ("tracker", vec![]),
+            ("ahrs", vec![]),
+            ("output", vec![]),
+            ("simulator", vec![]),
+            (
+                "mqtt",
+                vec![
+                    "manufacturer = \"acme\"".into(),
+                    "serial_number = \"agv-1\"".into(),
+                    "map_id = \"hall-a\"".into(),
+                ],
+            ),
+        ];
+        let keys = &mut sections.iter_mut().find(|(s, _)| *s == section).unwrap().1;
+        keys.retain(|k| !k.starts_with(&format!("{name} =")));
+        keys.push(format!("{name} = {value}"));
+        let mut text = String::new();
+        let mut line = 0;
+        for (s, keys) in &sections {
+            text.push_str(&format!("[{s}]\n"));
+            for k in keys {
+                text.push_str(k);
+                text.push('\n');
+                if *k == format!("{name} = {value}") && *s == section {
+                    line = text.lines().count();
+                }
+            }
+        }
+        (text, line)
+    }
+
+    /// The value of `range` as TOML text: arrays for the array keys (the
+    /// other components valid), integers for the integer keys.
+    fn value_text(range: &KeyRange, x: f64) -> String {
+        let number = if x.is_nan() {
+            "nan".to_string()
+        } else if x.is_infinite() {
+            if x > 0.0 { "inf" } else { "-inf" }.to_string()
+        } else if range.what == "an integer" || range.key == "ahrs.baud" {
+            format!("{}", x as i64)
+        } else {
+            format!("{x:?}")
+        };
+        if range == &ranges::FUSION_LEVER_ARM_M || range == &ranges::MQTT_MAP_TRANSFORM_XY {
+            format!("[{number}, 0.0, 0.0]")
+        } else if range == &ranges::MQTT_MAP_TRANSFORM_THETA {
+            format!("[0.0, 0.0, {number}]")
+        } else {
+            number
+        }
+    }
+
+    /// Each range is enforced where it says: both ends accepted (or, open,
+    /// just inside), just outside and the absurd values refused with the
+    /// key, its line and the range in the message.
+    #[test]
+    fn every_range_is_enforced_at_its_ends() {
+        let mut checked = 0;
+        for r in ranges::ALL {
+            let b = r.bounds;
+            let integer = r.what == "an integer" || r.key == "ahrs.baud";
+            let step = if integer {
+                1.0
+            } else {
+                (b.max - b.min).min(1.0).max(b.min.abs()) * 1e-6
+            };
+            let max = if b.max.is_finite() { b.max } else { 1e15 };
+            let inside = if b.open {
+                vec![b.min + step, max - step]
+            } else {
+                vec![b.min, max]
+            };
+            let mut outside = vec![f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -1e300];
+            if b.open {
+                outside.extend([b.min, b.max]);
+            } else {
+                outside.push(b.min - step.max(b.min.abs() * 1e-9));
+            }
+            if b.max.is_finite() {
+                outside.extend([b.max + step.max(b.max.abs() * 1e-9), 1e300]);
+            }
+            for x in inside {
+                let (text, _) = config_with(r.key, &value_text(r, x));
+                if let Err(e) = parse(&text, p()) {
+                    panic!("{} = {x:?} refused: {e:?}\n{text}", r.key);
+                }
+                checked += 1;
+            }
+            for x in outside {
+                if integer && !x.is_finite() {
+                    continue; // not an integer: a type error, tested elsewhere
+                }
+                if integer && x.abs() > 9e18 {
+                    continue;
+                }
+                let (text, line) = config_with(r.key, &value_text(r, x));
+                let e = errors(&text);
+                assert_eq!(e.len(), 1, "{} = {x:?}: {e:#?}", r.key);
+                assert_eq!(
+                    (e[0].field.as_str(), e[0].location.line),
+                    (r.key, line),
+                    "{} = {x:?}: {}",
+                    r.key,
+                    e[0]
+                );
+                assert!(
+                    e[0].message.contains(&b.interval()),
+                    "{} = {x:?}: {}",
+                    r.key,
+                    e[0]
+                );
+                checked += 1;
+            }
+        }
+        println!("{checked} edge values over {} keys", ranges::ALL.len());
+        assert!(checked > 150, "{checked}");
+    }
+
+    /// The numeric keys `config/trackfuse.toml` shows (set or commented
+    /// out), with the text of the comment block above each and its own
+    /// line: `(key, text)`.
+    fn annotated_numeric_keys() -> Vec<(String, String)> {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/trackfuse.toml");
+        let text = std::fs::read_to_string(path).unwrap();
+        let mut out = Vec::new();
+        let mut section = String::new();
+        let mut comments = String::new();
+        for line in text.lines() {
+            let bare = line.trim_start_matches('#').trim();
+            if bare.starts_with('[') && bare.ends_with(']') && !bare.contains('=') {
+                section = bare.trim_matches(['[', ']']).to_string();
+                comments.clear();
+                continue;
+            }
+            if let Some((k, v)) = bare.split_once(" = ") {
+                let k = k.trim();
+                // A number, or an array of numbers (not an empty one).
+                let numeric = v
+                    .trim_start_matches(|c: char| c == '[' || c.is_whitespace())
+                    .starts_with(|c: char| c.is_ascii_digit() || c == '-' || c == '.')
+                    && !v.contains('"');
+                if numeric && k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+                    out.push((format!("{section}.{k}"), format!("{comments}\n{line}")));
+                }
+                comments.clear();
+            } else if line.starts_with('#') {
+                comments.push_str(line);
+                comments.push('\n');
+            } else {
+                comments.clear();
+            }
+        }
+        out
+    }
+
+    /// Every numeric key has a range, written next to the key in
+    /// `config/trackfuse.toml` and in its docs table: a key added without
+    /// one fails here, naming it.
+    #[test]
+    fn every_numeric_key_has_its_range_documented() {
+        // Checked as rotations, not ranges.
+        const ROTATIONS: [&str; 2] = ["alignment.c_g_n", "ahrs.mounting"];
+        let annotated = annotated_numeric_keys();
+        for (key, _) in &annotated {
+            if ROTATIONS.contains(&key.as_str()) {
+                continue;
+            }
+            assert!(
+                ranges::ALL.iter().any(|r| r.key == key),
+                "{key} is a numeric key of config/trackfuse.toml without a range in config::ranges::ALL"
+            );
+        }
+        let docs = |name: &str| {
+            std::fs::read_to_string(
+                Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("docs")
+                    .join(name),
+            )
+            .unwrap()
+        };
+        for r in ranges::ALL {
+            let interval = r.bounds.interval();
+            let (_, around) = annotated
+                .iter()
+                .find(|(k, _)| k == r.key)
+                .unwrap_or_else(|| panic!("{} is not in config/trackfuse.toml", r.key));
+            assert!(
+                around.contains(&interval),
+                "config/trackfuse.toml does not give {} its range {interval}:\n{around}",
+                r.key
+            );
+            let (section, name) = r.key.split_once('.').unwrap();
+            let file = match section {
+                "site" | "fusion" => "fusion.md",
+                "output" => "udp-output.md",
+                "mqtt" => "mqtt.md",
+                _ => "daemon.md",
+            };
+            let text = docs(file);
+            let row = text
+                .lines()
+                .find(|l| l.starts_with(&format!("| `{name}`")))
+                .unwrap_or_else(|| panic!("docs/{file} has no table row for {}", r.key));
+            assert!(
+                row.contains(&interval),
+                "docs/{file} does not give {} its range {interval}: {row}",
+                r.key
+            );
+        }
+    }
+
+    #[test]
+    fn conversions_are_checked() {
+        assert_eq!(nanos_from_secs(1.5), Some(1_500_000_000));
+        assert_eq!(nanos_from_ms(50.0), Some(50_000_000));
+        assert_eq!(nanos_from_secs(9.3e9), None);
+        assert_eq!(nanos_from_secs(f64::NAN), None);
+        assert_eq!(nanos_from_ms(-1e300), None);
+        assert_eq!(
+            period_of_rate(100.0),
+            Some(std::time::Duration::from_millis(10))
+        );
+        for bad in [0.0, -1.0, 1e-300, f64::INFINITY, f64::NAN, 1e300] {
+            assert_eq!(period_of_rate(bad), None, "{bad}");
+        }
+        // Every range's ends convert (the daemon's plan relies on it).
+        for r in [
+            ranges::OUTPUT_RATE_HZ,
+            ranges::MQTT_RATE_HZ,
+            ranges::SIMULATOR_AHRS_RATE_HZ,
+        ] {
+            assert!(
+                period_of_rate(r.bounds.min).is_some() && period_of_rate(r.bounds.max).is_some()
+            );
+        }
+        for r in [
+            ranges::FUSION_MAX_DEAD_RECKONING_S,
+            ranges::FUSION_REJECT_RESET_S,
+            ranges::OUTPUT_LEASE_S,
+        ] {
+            assert!(nanos_from_secs(r.bounds.max).is_some());
+        }
+        // A config built in code, past any range: refused, not saturated.
+        let mut c = parse(MINIMAL, p()).unwrap();
+        c.fusion.max_dead_reckoning_s = 1e300;
+        let e = c.try_engine_config().unwrap_err();
+        assert!(e.contains("fusion.max_dead_reckoning_s"), "{e}");
+        assert_eq!(c.engine_config().max_dead_reckoning_ns, i64::MAX);
     }
 }

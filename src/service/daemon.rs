@@ -39,8 +39,55 @@ use crate::sim::devices::{DeviceOptions, SimulatedDevices};
 pub const STATUS_INTERVAL: Duration = Duration::from_secs(1);
 pub const STATUS_INTERVAL_JOURNAL: Duration = Duration::from_secs(60);
 
+/// What the daemon derives from a config before a task runs, and again at
+/// every reload, in the units its tasks use. Every conversion is checked:
+/// a config that passes validation always plans (its ranges see to it, and
+/// a property test over generated configs checks it), and one that did not
+/// would be refused here, never abort a task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    pub engine: crate::core::engine::EngineConfig,
+    /// `[alignment]` and the timer period of the AHRS-silent stream.
+    pub fusion: FusionSettings,
+    pub tracker_latency_ns: i64,
+    pub ahrs_latency_ns: i64,
+}
+
+/// The [`Plan`] of `config`, or what does not convert (a key and its
+/// value). Also checks the conversions that tasks make themselves from the
+/// config (the subscription lease, the telegram and MQTT periods).
+pub fn plan(config: &Config) -> Result<Plan, String> {
+    use crate::config::{nanos_from_ms, nanos_from_secs, period_of_rate, ranges};
+    let engine = config.try_engine_config()?;
+    let o = &config.output;
+    let bad = |key: &str, value: f64| format!("{key} = {value:?} does not convert to a time");
+    let period =
+        period_of_rate(o.rate_hz).ok_or_else(|| bad(ranges::OUTPUT_RATE_HZ.key, o.rate_hz))?;
+    // The subscription table converts the lease and the publisher the
+    // period to nanoseconds themselves.
+    nanos_from_secs(o.lease_s).ok_or_else(|| bad(ranges::OUTPUT_LEASE_S.key, o.lease_s))?;
+    nanos_from_secs(period.as_secs_f64())
+        .filter(|&ns| ns > 0)
+        .ok_or_else(|| bad(ranges::OUTPUT_RATE_HZ.key, o.rate_hz))?;
+    if let Some(m) = &config.mqtt {
+        period_of_rate(m.rate_hz).ok_or_else(|| bad(ranges::MQTT_RATE_HZ.key, m.rate_hz))?;
+    }
+    let latency = |key: &str, ms: f64| nanos_from_ms(ms).ok_or_else(|| bad(key, ms));
+    Ok(Plan {
+        engine,
+        fusion: FusionSettings {
+            c_g_n: config.alignment.c_g_n,
+            period,
+        },
+        tracker_latency_ns: latency(ranges::TRACKER_LATENCY_MS.key, config.tracker.latency_ms)?,
+        ahrs_latency_ns: latency(ranges::AHRS_LATENCY_MS.key, config.ahrs.latency_ms)?,
+    })
+}
+
 /// Runs the daemon until a signal stops it.
 pub fn run(config: Config, config_path: &Path) -> Result<(), CliError> {
+    let plan =
+        plan(&config).map_err(|e| CliError::Usage(format!("{}: {e}", config_path.display())))?;
     logging::init();
     if !ahrs_serial::supports(config.ahrs.protocol) {
         return Err(CliError::Usage(format!(
@@ -53,7 +100,7 @@ pub fn run(config: Config, config_path: &Path) -> Result<(), CliError> {
         .enable_all()
         .build()
         .map_err(|e| CliError::Runtime(anyhow!("cannot start the runtime: {e}")))?;
-    let result = runtime.block_on(serve(config, config_path.to_path_buf()));
+    let result = runtime.block_on(serve(config, plan, config_path.to_path_buf()));
     runtime.shutdown_timeout(Duration::from_millis(200));
     result.map_err(CliError::Runtime)
 }
@@ -67,7 +114,7 @@ fn mac_key() -> anyhow::Result<[u8; 16]> {
     Ok(key)
 }
 
-async fn serve(config: Config, config_path: PathBuf) -> anyhow::Result<()> {
+async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Result<()> {
     let clock = HostClock::new();
     let status = Arc::new(Status::default());
     let notifier = Arc::new(Notifier::from_env().unwrap_or_else(|e| {
@@ -149,8 +196,8 @@ async fn serve(config: Config, config_path: PathBuf) -> anyhow::Result<()> {
 
     let (source_tx, source_rx) = mpsc::channel(SOURCE_CHANNEL);
     let (estimate_tx, estimate_rx) = mpsc::channel(ESTIMATE_CHANNEL);
-    let engine = RewindingEngine::new(Engine::new(config.engine_config()));
-    let (fusion_reload, fusion_reload_rx) = watch::channel(fusion_settings(&config));
+    let engine = RewindingEngine::new(Engine::new(plan.engine.clone()));
+    let (fusion_reload, fusion_reload_rx) = watch::channel(plan.fusion);
     let (output_reload, output_reload_rx) = watch::channel(config.output.clone());
     let fusion = FusionTask::new(
         engine,
@@ -158,7 +205,7 @@ async fn serve(config: Config, config_path: PathBuf) -> anyhow::Result<()> {
         status.clone(),
         estimate_tx,
         recorder,
-        config.output.rate_hz,
+        plan.fusion.period,
     )
     .with_reload(fusion_reload_rx)
     .with_watchdog(Watchdog::new(notifier.clone()));
@@ -170,16 +217,16 @@ async fn serve(config: Config, config_path: PathBuf) -> anyhow::Result<()> {
         connect: tracker_addr,
         protocol: config.tracker.protocol,
         unit: config.tracker.unit,
-        latency_ns: (config.tracker.latency_ms * 1e6).round() as i64,
+        latency_ns: plan.tracker_latency_ns,
         capture: tracker_tap,
     };
     let ahrs = AhrsSettings {
         path: ahrs_path.clone(),
         baud: config.ahrs.baud,
         c_s_b: config.ahrs.c_s_b(),
-        latency_ns: (config.ahrs.latency_ms * 1e6).round() as i64,
+        latency_ns: plan.ahrs_latency_ns,
         protocol: config.ahrs.protocol,
-        gravity: config.engine_config().earth.gravity,
+        gravity: plan.engine.earth.gravity,
         capture: ahrs_tap,
     };
     let tracker_task = tokio::spawn(tracker_tcp::run(
@@ -285,13 +332,6 @@ async fn serve(config: Config, config_path: PathBuf) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn fusion_settings(config: &Config) -> FusionSettings {
-    FusionSettings {
-        c_g_n: config.alignment.c_g_n,
-        rate_hz: config.output.rate_hz,
-    }
-}
-
 /// SIGHUP: takes the re-read config file and applies what can change while
 /// running (`docs/operations.md`, "Reloading"): the alignment to the
 /// engine (filter state kept) and `[output]` except `listen` to the
@@ -305,11 +345,27 @@ fn reload(
     fusion: &watch::Sender<FusionSettings>,
     output: &watch::Sender<crate::config::OutputConfig>,
 ) {
-    let new = match loaded {
+    // What a reload applies is planned like a start: a config that would
+    // not start is not applied either.
+    let planned = loaded.and_then(|c| match plan(&c) {
+        Ok(p) => Ok((c, p)),
+        Err(e) => Err(vec![crate::error::InputError {
+            location: crate::error::Location::new(path, 1, 1),
+            field: String::new(),
+            message: e,
+        }]),
+    });
+    let (new, new_plan) = match planned {
         Ok(c) => c,
         Err(errors) => {
-            for e in &errors {
+            // The first few: a file of a million mistakes must not flood
+            // the journal.
+            let listed = crate::error::MAX_LISTED_ERRORS;
+            for e in errors.iter().take(listed) {
                 tracing::error!("reload: {e}");
+            }
+            if errors.len() > listed {
+                tracing::error!("reload: {} more error(s) not listed", errors.len() - listed);
             }
             tracing::error!(
                 "SIGHUP: {} not reloaded ({} error(s)); running unchanged",
@@ -382,10 +438,10 @@ fn reload(
         running.output = out;
         output.send_replace(running.output.clone());
     }
+    // The new alignment (now running's) and the new output's period.
     fusion.send_if_modified(|s| {
-        let new = fusion_settings(running);
-        let modified = *s != new;
-        *s = new;
+        let modified = *s != new_plan.fusion;
+        *s = new_plan.fusion;
         modified
     });
     tracing::info!(

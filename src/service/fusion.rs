@@ -44,12 +44,12 @@ pub struct Estimate {
 }
 
 /// What a reload (SIGHUP) changes in the fusion task: the alignment and
-/// the rate of the timer that keeps the stream going while the AHRS is
-/// silent.
+/// the period of the timer that keeps the stream going while the AHRS is
+/// silent (`1 / output.rate_hz`, converted by the daemon's checked plan).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FusionSettings {
     pub c_g_n: Matrix3<f64>,
-    pub rate_hz: f64,
+    pub period: Duration,
 }
 
 pub struct FusionTask {
@@ -85,7 +85,7 @@ impl FusionTask {
         status: Arc<Status>,
         out: Sender<Estimate>,
         recorder: Option<Recorder>,
-        rate_hz: f64,
+        period: Duration,
     ) -> Self {
         let tracker_timeout_ns = engine.engine().config().tracker_timeout_ns;
         Self {
@@ -96,7 +96,7 @@ impl FusionTask {
             status,
             out,
             recorder,
-            period: Duration::from_secs_f64(1.0 / rate_hz),
+            period,
             tracker_timeout_ns,
             last_ahrs_arrival: None,
             last_state: None,
@@ -164,7 +164,13 @@ impl FusionTask {
 
     fn apply(&mut self, settings: FusionSettings) {
         self.engine.set_alignment(settings.c_g_n);
-        self.period = Duration::from_secs_f64(1.0 / settings.rate_hz);
+        // The next tick moves to one new period after the last: a reload
+        // from 0.1 Hz to 50 Hz must not wait out the old 10 s.
+        let ns = |d: Duration| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX);
+        let last_tick = self.next_tick.0.saturating_sub(ns(self.period));
+        let sooner = last_tick.saturating_add(ns(settings.period));
+        self.next_tick = Timestamp(self.next_tick.0.min(sooner));
+        self.period = settings.period;
     }
 
     /// When the timer must look next: when the AHRS would turn stale, or,
@@ -293,8 +299,8 @@ impl FusionTask {
             ..self.status.snapshot()
         });
         // The next tick one period on (or now, if the loop fell behind).
-        let period = self.period.as_nanos() as i64;
-        self.next_tick = Timestamp((self.next_tick.0 + period).max(now.0));
+        let period = i64::try_from(self.period.as_nanos()).unwrap_or(i64::MAX);
+        self.next_tick = Timestamp(self.next_tick.0.saturating_add(period).max(now.0));
     }
 
     /// The estimate while the AHRS is silent; `tick` is its time in mode 0.
