@@ -1,27 +1,66 @@
 //! Driving the engine from two time-ordered streams: the merge that replay,
 //! the benchmarks and the accuracy tests share.
 
-use crate::core::engine::{AhrsSample, Engine, FusedState, TrackerReport};
+use crate::core::engine::{AhrsSample, Engine, FusedState, Refused, TrackerReport};
+
+/// An input the engine refused, with where it came from (`PA`, `PT`: a
+/// row's place in its file, or `()`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Refusal<PA, PT> {
+    Ahrs {
+        sample: AhrsSample,
+        place: PA,
+        why: Refused,
+    },
+    Tracker {
+        report: TrackerReport,
+        place: PT,
+        why: Refused,
+    },
+}
 
 /// Feeds `engine` the AHRS samples and tracker reports of two time-ordered
 /// streams, each report before the first AHRS sample at or after its time,
 /// and hands every fused state to `on_state`. Stops at the first error of
-/// either stream or of `on_state`. Samples the engine refuses (which a
-/// validated file never contains) are counted by the engine and skipped.
+/// either stream or of `on_state`. Samples the engine refuses are counted
+/// by the engine and skipped ([`fuse_placed_streams`] reports them).
 pub fn fuse_streams<E>(
     engine: &mut Engine,
     ahrs: impl IntoIterator<Item = Result<AhrsSample, E>>,
     tracker: impl IntoIterator<Item = Result<TrackerReport, E>>,
+    on_state: impl FnMut(&FusedState) -> Result<(), E>,
+) -> Result<(), E> {
+    fuse_placed_streams(
+        engine,
+        ahrs.into_iter().map(|r| r.map(|s| (s, ()))),
+        tracker.into_iter().map(|r| r.map(|t| (t, ()))),
+        on_state,
+        |_: Refusal<(), ()>| Ok(()),
+    )
+}
+
+/// [`fuse_streams`] over items that carry where they came from: each
+/// input the engine refuses goes to `on_refused` with its place, which may
+/// stop the run with an error (replay without `--skip-bad-rows`) or count
+/// it and go on.
+pub fn fuse_placed_streams<E, PA, PT>(
+    engine: &mut Engine,
+    ahrs: impl IntoIterator<Item = Result<(AhrsSample, PA), E>>,
+    tracker: impl IntoIterator<Item = Result<(TrackerReport, PT), E>>,
     mut on_state: impl FnMut(&FusedState) -> Result<(), E>,
+    mut on_refused: impl FnMut(Refusal<PA, PT>) -> Result<(), E>,
 ) -> Result<(), E> {
     let mut tracker = tracker.into_iter().peekable();
-    for sample in ahrs {
-        let sample = sample?;
+    for item in ahrs {
+        let (sample, place) = item?;
         while let Some(next) = tracker.peek() {
             match next {
-                Ok(r) if r.t <= sample.t => {
-                    let _ = engine.on_tracker(*r);
-                    tracker.next();
+                Ok((r, _)) if r.t <= sample.t => {
+                    if let Some(Ok((report, place))) = tracker.next()
+                        && let Err(why) = engine.on_tracker(report)
+                    {
+                        on_refused(Refusal::Tracker { report, place, why })?;
+                    }
                 }
                 Ok(_) => break,
                 Err(_) => {
@@ -31,14 +70,22 @@ pub fn fuse_streams<E>(
                 }
             }
         }
-        if let Ok(state) = engine.on_ahrs(sample) {
-            on_state(&state)?;
+        match engine.on_ahrs(sample) {
+            Ok(state) => on_state(&state)?,
+            Err(why) => on_refused(Refusal::Ahrs { sample, place, why })?,
         }
     }
     // Reports after the last AHRS sample produce no output; surface their
     // errors all the same, so a damaged file is never silently accepted.
-    for r in tracker {
-        r?;
+    // What the engine would refuse of them, a copy of it tells (the
+    // engine's own counters stay those of the fused reports).
+    let mut probe: Option<Engine> = None;
+    for item in tracker {
+        let (report, place) = item?;
+        let probe = probe.get_or_insert_with(|| engine.clone());
+        if let Err(why) = probe.on_tracker(report) {
+            on_refused(Refusal::Tracker { report, place, why })?;
+        }
     }
     Ok(())
 }

@@ -2,13 +2,19 @@
 //! OUT.csv, with a summary a person can read. Deterministic: the output
 //! depends on the input files and the config only.
 
-use crate::core::engine::{Engine, EngineConfig, EngineStats, FusedState, Mode};
+use crate::core::engine::{
+    Engine, EngineConfig, EngineStats, FusedState, MAX_FIX_RANGE_M, MAX_SPECIFIC_FORCE, Mode,
+    Refused,
+};
 use crate::core::time::Timestamp;
-use crate::error::CliError;
-use crate::files::{AhrsReader, OutputWriter, TrackerReader};
-use crate::fusion_run::fuse_streams;
+use crate::error::{CliError, InputError, Location};
+use crate::files::{
+    AHRS_COLUMNS, AhrsReader, OutputWriter, RowPlace, TRACKER_COLUMNS, TrackerReader,
+};
+use crate::fusion_run::{Refusal, fuse_placed_streams};
 use std::fmt;
 use std::io::{BufRead, Write};
+use std::path::Path;
 
 /// What happened during a replay, for the closing summary.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -27,6 +33,8 @@ pub struct ReplaySummary {
     pub first_t: Option<Timestamp>,
     pub last_t: Option<Timestamp>,
     pub engine: EngineStats,
+    /// Rows the engine refused that were skipped (`--skip-bad-rows`).
+    pub skipped: RefusedRows,
     pub truth: Option<TruthComparison>,
     dr_start: Option<Timestamp>,
     last_state: Option<(Mode, f64)>,
@@ -167,6 +175,9 @@ impl fmt::Display for ReplaySummary {
                 e.ahrs_rejected, e.ahrs_gaps, e.reports_rejected, e.reports_overflowed
             )?;
         }
+        if self.skipped.total() > 0 {
+            writeln!(f, "skipped rows (--skip-bad-rows): {}", self.skipped)?;
+        }
         if let Some(t) = &self.truth {
             let rms = |s: f64, n: u64| {
                 if n == 0 {
@@ -206,24 +217,244 @@ pub fn engine_and_summary(cfg: EngineConfig, with_truth: bool) -> (Engine, Repla
 
 /// Replays two sample streams through `engine` into `out`, calling
 /// `observe` with every fused state after it is written. Stops at the first
-/// malformed row (an input error naming file, line and column) or write
-/// error.
+/// malformed row (an input error naming file, line and column), at the
+/// first row the engine refuses (the same, saying what was refused), or at
+/// a write error.
 pub fn replay<RA: BufRead, RT: BufRead, W: Write>(
     engine: &mut Engine,
     ahrs: &mut AhrsReader<RA>,
     tracker: &mut TrackerReader<RT>,
     out: &mut OutputWriter<W>,
-    mut observe: impl FnMut(&FusedState),
+    observe: impl FnMut(&FusedState),
 ) -> Result<(), CliError> {
-    fuse_streams::<CliError>(
+    replay_rows(engine, ahrs, tracker, out, observe, |_, e| {
+        Err(CliError::Input(vec![e]))
+    })
+}
+
+/// [`replay`], with `on_refused` deciding about each row the engine
+/// refuses: an error stops the replay, `Ok` skips the row
+/// (`--skip-bad-rows`).
+pub fn replay_rows<RA: BufRead, RT: BufRead, W: Write>(
+    engine: &mut Engine,
+    ahrs: &mut AhrsReader<RA>,
+    tracker: &mut TrackerReader<RT>,
+    out: &mut OutputWriter<W>,
+    mut observe: impl FnMut(&FusedState),
+    mut on_refused: impl FnMut(RefusedKind, InputError) -> Result<(), CliError>,
+) -> Result<(), CliError> {
+    let ahrs_path = ahrs.path().to_path_buf();
+    let tracker_path = tracker.path().to_path_buf();
+    fuse_placed_streams::<CliError, _, _>(
         engine,
-        std::iter::from_fn(|| ahrs.next_sample()).map(|r| r.map_err(CliError::from)),
-        std::iter::from_fn(|| tracker.next_report()).map(|r| r.map_err(CliError::from)),
+        std::iter::from_fn(|| ahrs.next_placed()).map(|r| r.map_err(CliError::from)),
+        std::iter::from_fn(|| tracker.next_placed()).map(|r| r.map_err(CliError::from)),
         |state| {
             out.write(state)
                 .map_err(|e| CliError::Runtime(anyhow::anyhow!("cannot write the output: {e}")))?;
             observe(state);
             Ok(())
         },
+        |refusal| {
+            let (kind, error) = refused_row(&refusal, &ahrs_path, &tracker_path);
+            on_refused(kind, error)
+        },
     )
+}
+
+/// What was wrong with a row the engine refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RefusedKind {
+    /// A pitch beyond +-90 deg.
+    Pitch,
+    /// A specific force above the engine's 500 m/s^2.
+    SpecificForce,
+    AhrsNonFinite,
+    AhrsNotAfterPrevious,
+    /// A fix more than 10 km from the tracker.
+    FixRange,
+    FixNonFinite,
+    /// A report older than the engine's state.
+    ReportLate,
+}
+
+impl RefusedKind {
+    pub const ALL: [RefusedKind; 7] = [
+        RefusedKind::Pitch,
+        RefusedKind::SpecificForce,
+        RefusedKind::AhrsNonFinite,
+        RefusedKind::AhrsNotAfterPrevious,
+        RefusedKind::FixRange,
+        RefusedKind::FixNonFinite,
+        RefusedKind::ReportLate,
+    ];
+
+    /// Whether it is an A.csv row (else a T.csv row).
+    pub fn is_ahrs(self) -> bool {
+        matches!(
+            self,
+            RefusedKind::Pitch
+                | RefusedKind::SpecificForce
+                | RefusedKind::AhrsNonFinite
+                | RefusedKind::AhrsNotAfterPrevious
+        )
+    }
+
+    /// For the summary: "a pitch beyond +-90 deg".
+    pub fn describe(self) -> &'static str {
+        match self {
+            RefusedKind::Pitch => "a pitch beyond +-90 deg",
+            RefusedKind::SpecificForce => "a specific force above 500 m/s^2",
+            RefusedKind::AhrsNonFinite => "a non-finite value",
+            RefusedKind::AhrsNotAfterPrevious => "a time not after the previous sample",
+            RefusedKind::FixRange => "a fix more than 10 km from the tracker",
+            RefusedKind::FixNonFinite => "a non-finite fix",
+            RefusedKind::ReportLate => "a time before the engine's state (late)",
+        }
+    }
+
+    fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// Refused rows, counted by kind.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RefusedRows {
+    counts: [u64; 7],
+}
+
+impl RefusedRows {
+    pub fn add(&mut self, kind: RefusedKind) {
+        self.counts[kind.index()] += 1;
+    }
+
+    pub fn count(&self, kind: RefusedKind) -> u64 {
+        self.counts[kind.index()]
+    }
+
+    pub fn total(&self) -> u64 {
+        self.counts.iter().sum()
+    }
+}
+
+/// `3 A.csv rows (2 with a pitch beyond +-90 deg, 1 with a specific force
+/// above 500 m/s^2), 1 T.csv row (1 with a fix more than 10 km from the
+/// tracker)`.
+impl fmt::Display for RefusedRows {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let mut parts = Vec::new();
+        for (ahrs, file) in [(true, "A.csv"), (false, "T.csv")] {
+            let kinds: Vec<String> = RefusedKind::ALL
+                .iter()
+                .filter(|k| k.is_ahrs() == ahrs && self.count(**k) > 0)
+                .map(|k| format!("{} with {}", self.count(*k), k.describe()))
+                .collect();
+            let n: u64 = RefusedKind::ALL
+                .iter()
+                .filter(|k| k.is_ahrs() == ahrs)
+                .map(|k| self.count(*k))
+                .sum();
+            if n > 0 {
+                let rows = if n == 1 { "row" } else { "rows" };
+                parts.push(format!("{n} {file} {rows} ({})", kinds.join(", ")));
+            }
+        }
+        f.write_str(&parts.join(", "))
+    }
+}
+
+/// A number for a message: plain while short, else in exponent form.
+fn short(x: f64) -> String {
+    if x.abs() < 1e6 {
+        format!("{x:.3}")
+    } else {
+        format!("{x:.3e}")
+    }
+}
+
+/// `|v|`, finite for any finite `v` (1e308 squared is not).
+fn norm_without_overflow(v: &nalgebra::Vector3<f64>) -> f64 {
+    let m = v.amax();
+    if m == 0.0 { 0.0 } else { m * (v / m).norm() }
+}
+
+/// What the engine refused, as an error at the row and field concerned.
+fn refused_row(
+    refusal: &Refusal<RowPlace<7>, RowPlace<5>>,
+    ahrs_path: &Path,
+    tracker_path: &Path,
+) -> (RefusedKind, InputError) {
+    let at = |path: &Path, line: usize, column: usize, field: &str, message: String| InputError {
+        location: Location::new(path, line, column),
+        field: field.to_string(),
+        message,
+    };
+    match *refusal {
+        Refusal::Ahrs { sample, place, why } => {
+            let col = |name: &str| AHRS_COLUMNS.iter().position(|c| *c == name).unwrap_or(0);
+            let (kind, field, message) = match why {
+                // The engine's own test: beyond 90 deg by more than rounding.
+                Refused::OutOfRange
+                    if sample.attitude.pitch.abs() > std::f64::consts::FRAC_PI_2 + 1e-9 =>
+                {
+                    (
+                        RefusedKind::Pitch,
+                        "pitch_deg",
+                        format!(
+                            "{} deg: the engine refuses a pitch beyond +-90 deg (the eq. 7 angles have pitch in [-90, 90])",
+                            short(sample.attitude.pitch.to_degrees())
+                        ),
+                    )
+                }
+                Refused::OutOfRange => (
+                    RefusedKind::SpecificForce,
+                    // The largest component's column.
+                    ["f_x", "f_y", "f_z"][sample.f_b.iamax()],
+                    format!(
+                        "|f| = {} m/s^2: the engine refuses a specific force above {MAX_SPECIFIC_FORCE} m/s^2 (51 g; no AHRS on a vehicle measures that)",
+                        short(norm_without_overflow(&sample.f_b))
+                    ),
+                ),
+                Refused::NonFinite => (
+                    RefusedKind::AhrsNonFinite,
+                    "t_s",
+                    "the engine refuses a sample with a non-finite value".to_string(),
+                ),
+                Refused::NotAfterPrevious => (
+                    RefusedKind::AhrsNotAfterPrevious,
+                    "t_s",
+                    "the engine refuses a sample not after the previous one".to_string(),
+                ),
+            };
+            let column = place.columns[col(field)];
+            (kind, at(ahrs_path, place.line, column, field, message))
+        }
+        Refusal::Tracker { report, place, why } => {
+            let col = |name: &str| TRACKER_COLUMNS.iter().position(|c| *c == name).unwrap_or(0);
+            let (kind, field, message) = match why {
+                Refused::OutOfRange => (
+                    RefusedKind::FixRange,
+                    "x_mm",
+                    format!(
+                        "the fix is {} m from the tracker: the engine refuses fixes more than {} km away",
+                        short(report.position.map_or(f64::NAN, |p| p.norm())),
+                        MAX_FIX_RANGE_M / 1000.0
+                    ),
+                ),
+                Refused::NonFinite => (
+                    RefusedKind::FixNonFinite,
+                    "x_mm",
+                    "the engine refuses a fix with a non-finite coordinate".to_string(),
+                ),
+                Refused::NotAfterPrevious => (
+                    RefusedKind::ReportLate,
+                    "t_s",
+                    "the engine refuses a report older than its state (late)".to_string(),
+                ),
+            };
+            let column = place.columns[col(field)];
+            (kind, at(tracker_path, place.line, column, field, message))
+        }
+    }
 }

@@ -972,6 +972,15 @@ fn write_file(path: &Path, contents: &str) -> Result<(), CliError> {
 /// `trackfuse calibrate`: reads the session, writes ALIGN.toml (and the
 /// report), prints the listing.
 pub fn run(args: &CalibrateArgs) -> Result<(), CliError> {
+    let mut inputs = vec![("--input", args.input.as_path())];
+    if let Some(t) = &args.target {
+        inputs.push(("--target", t.as_path()));
+    }
+    let mut outputs = vec![("--output", args.output.as_path())];
+    if let Some(r) = &args.report {
+        outputs.push(("--report", r.as_path()));
+    }
+    super::refuse_overwriting(&outputs, &inputs)?;
     let out = calibrate(args)?;
     write_file(&args.output, &out.toml)?;
     if let (Some(path), Some(svg)) = (&args.report, &out.report_svg) {

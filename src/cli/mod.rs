@@ -113,3 +113,49 @@ pub fn print_stdout(text: &str) -> Result<(), CliError> {
         _ => Ok(()),
     }
 }
+
+/// Refuses (exit 2) to write an output over an input or over another
+/// output: the same file by device and inode, whatever the paths say (a
+/// symbolic link, `./A.csv` against `A.csv`, a hard link), or, for outputs
+/// that do not exist yet, the same resolved path. `--output A.csv` would
+/// otherwise truncate the recording before a byte of it was read.
+pub fn refuse_overwriting(
+    outputs: &[(&str, &std::path::Path)],
+    inputs: &[(&str, &std::path::Path)],
+) -> Result<(), CliError> {
+    use std::os::unix::fs::MetadataExt as _;
+    #[derive(PartialEq)]
+    enum FileId {
+        Inode(u64, u64),
+        Path(std::path::PathBuf),
+    }
+    let id = |p: &std::path::Path| match std::fs::metadata(p) {
+        Ok(m) => Some(FileId::Inode(m.dev(), m.ino())),
+        // Not there yet: its directory resolved, and its name.
+        Err(_) => {
+            let dir = match p.parent() {
+                Some(d) if !d.as_os_str().is_empty() => d,
+                _ => std::path::Path::new("."),
+            };
+            let name = p.file_name()?;
+            Some(FileId::Path(std::fs::canonicalize(dir).ok()?.join(name)))
+        }
+    };
+    for (i, (flag, path)) in outputs.iter().enumerate() {
+        let Some(out) = id(path) else {
+            continue;
+        };
+        let others = inputs.iter().chain(&outputs[..i]);
+        if let Some((other_flag, other)) = others
+            .into_iter()
+            .find(|(_, p)| id(p).as_ref() == Some(&out))
+        {
+            return Err(CliError::Usage(format!(
+                "{flag} {} is the same file as {other_flag} {}: writing it would destroy that; choose another path",
+                path.display(),
+                other.display()
+            )));
+        }
+    }
+    Ok(())
+}

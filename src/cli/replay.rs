@@ -5,7 +5,7 @@ use crate::core::time::Timestamp;
 use crate::error::CliError;
 use crate::files::{AhrsReader, OutputWriter, TrackerReader, TruthReader, TruthRow};
 use crate::plot::{PlotDecimator, PlotPoint, write_replay_plot};
-use crate::replay::{engine_and_summary, replay};
+use crate::replay::{RefusedRows, engine_and_summary, replay_rows};
 use anyhow::Context;
 use std::fs::File;
 use std::io::BufReader;
@@ -34,7 +34,18 @@ pub struct ReplayArgs {
     /// Print no summary.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Skip the rows the fusion engine refuses (a pitch beyond +-90 deg, a
+    /// specific force above 500 m/s^2, a fix more than 10 km away) and
+    /// count them in the summary, instead of stopping with exit code 2.
+    #[arg(long)]
+    pub skip_bad_rows: bool,
 }
+
+/// Truth rows read into memory at most (14 hours at 200 Hz, about 1 GB).
+pub const MAX_TRUTH_ROWS: usize = 10_000_000;
+
+/// Skipped rows listed on stderr one by one before they are only counted.
+const MAX_LISTED_SKIPPED: u64 = 10;
 
 fn open(path: &Path) -> Result<BufReader<File>, CliError> {
     let f = File::open(path)
@@ -71,6 +82,19 @@ impl TruthTrack {
 
 pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
     let started = std::time::Instant::now();
+    let mut inputs = vec![
+        ("--config", args.config.as_path()),
+        ("--ahrs", args.ahrs.as_path()),
+        ("--tracker", args.tracker.as_path()),
+    ];
+    if let Some(t) = &args.truth {
+        inputs.push(("--truth", t.as_path()));
+    }
+    let mut outputs = vec![("--output", args.output.as_path())];
+    if let Some(p) = &args.plot {
+        outputs.push(("--plot", p.as_path()));
+    }
+    super::refuse_overwriting(&outputs, &inputs)?;
     let config = crate::config::load(&args.config).map_err(CliError::Input)?;
     let mut truth = match &args.truth {
         None => None,
@@ -78,6 +102,12 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
             let mut rows = Vec::new();
             let mut reader = TruthReader::new(open(path)?, path);
             while let Some(row) = reader.next_row() {
+                if rows.len() == MAX_TRUTH_ROWS {
+                    return Err(CliError::Usage(format!(
+                        "{}: more than {MAX_TRUTH_ROWS} rows, the most a truth file may have (it is held in memory)",
+                        path.display()
+                    )));
+                }
                 rows.push(row?);
             }
             Some(TruthTrack { rows, cursor: 0 })
@@ -96,25 +126,48 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
         .as_ref()
         .map(|_| PlotDecimator::new(expected, 20_000));
 
-    replay(&mut engine, &mut ahrs, &mut tracker, &mut out, |state| {
-        let error_h = match state.mode {
-            Mode::Invalid => None,
-            _ => truth
-                .as_mut()
-                .and_then(|t| t.horizontal_error(state.t, state.position.x, state.position.y)),
-        };
-        summary.observe(state, error_h);
-        if let Some(p) = plot.as_mut() {
-            p.push(PlotPoint {
-                t_s: state.t.as_secs_f64(),
-                mode: state.mode,
-                x: state.position.x,
-                y: state.position.y,
-                sigma_h: state.sigma_horizontal(),
-                error_h,
-            });
+    let mut skipped = RefusedRows::default();
+    let on_refused = |kind, error: crate::error::InputError| {
+        if !args.skip_bad_rows {
+            return Err(CliError::Input(vec![error]));
         }
-    })?;
+        skipped.add(kind);
+        let n = skipped.total();
+        if n <= MAX_LISTED_SKIPPED {
+            eprintln!("trackfuse: skipped {error}");
+        }
+        if n == MAX_LISTED_SKIPPED {
+            eprintln!("trackfuse: further refused rows are skipped and counted, not listed");
+        }
+        Ok(())
+    };
+    replay_rows(
+        &mut engine,
+        &mut ahrs,
+        &mut tracker,
+        &mut out,
+        |state| {
+            let error_h = match state.mode {
+                Mode::Invalid => None,
+                _ => truth
+                    .as_mut()
+                    .and_then(|t| t.horizontal_error(state.t, state.position.x, state.position.y)),
+            };
+            summary.observe(state, error_h);
+            if let Some(p) = plot.as_mut() {
+                p.push(PlotPoint {
+                    t_s: state.t.as_secs_f64(),
+                    mode: state.mode,
+                    x: state.position.x,
+                    y: state.position.y,
+                    sigma_h: state.sigma_horizontal(),
+                    error_h,
+                });
+            }
+        },
+        on_refused,
+    )?;
+    summary.skipped = skipped;
     out.finish()
         .with_context(|| format!("cannot write {}", args.output.display()))?;
     summary.engine = engine.stats();

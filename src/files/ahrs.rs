@@ -6,7 +6,7 @@ use std::path::Path;
 
 use nalgebra::Vector3;
 
-use super::csv::{CsvReader, Row, TimeOrder};
+use super::csv::{CsvReader, Row, RowPlace, TimeOrder};
 use crate::core::conventions::Euler;
 use crate::core::engine::AhrsSample;
 use crate::error::InputError;
@@ -56,6 +56,15 @@ impl<R: BufRead> AhrsReader<R> {
     pub fn next_sample(&mut self) -> Option<Result<AhrsSample, InputError>> {
         Some(match self.csv.next_row()? {
             Ok(row) => parse(&row, &mut self.order),
+            Err(e) => Err(e),
+        })
+    }
+
+    /// [`Self::next_sample`] with where its row is (for an error found
+    /// later: a sample the engine refuses).
+    pub fn next_placed(&mut self) -> Option<Result<(AhrsSample, RowPlace<7>), InputError>> {
+        Some(match self.csv.next_row()? {
+            Ok(row) => parse(&row, &mut self.order).map(|s| (s, row.place())),
             Err(e) => Err(e),
         })
     }

@@ -442,6 +442,16 @@ impl<'a, const N: usize> Row<'a, N> {
         Ok(row)
     }
 
+    /// Where this row is: its line and the column of each field.
+    pub(crate) fn place(&self) -> RowPlace<N> {
+        RowPlace {
+            line: self.line_no,
+            // Byte offsets: exact as columns up to the first non-ASCII
+            // character, and a row whose fields parse as numbers is ASCII.
+            columns: self.starts.map(|b| b + 1),
+        }
+    }
+
     /// The trimmed text of field `i`.
     pub(crate) fn str(&self, i: usize) -> &'a str {
         self.fields[i]

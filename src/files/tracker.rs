@@ -6,7 +6,7 @@ use std::path::Path;
 
 use nalgebra::Vector3;
 
-use super::csv::{CsvReader, Row, TimeOrder, show};
+use super::csv::{CsvReader, Row, RowPlace, TimeOrder, show};
 use crate::core::engine::TrackerReport;
 use crate::error::InputError;
 
@@ -58,6 +58,14 @@ impl<R: BufRead> TrackerReader<R> {
     pub fn next_report(&mut self) -> Option<Result<TrackerReport, InputError>> {
         Some(match self.csv.next_row()? {
             Ok(row) => parse(&row, &mut self.order, self.units_per_metre),
+            Err(e) => Err(e),
+        })
+    }
+
+    /// [`Self::next_report`] with where its row is.
+    pub fn next_placed(&mut self) -> Option<Result<(TrackerReport, RowPlace<5>), InputError>> {
+        Some(match self.csv.next_row()? {
+            Ok(row) => parse(&row, &mut self.order, self.units_per_metre).map(|r| (r, row.place())),
             Err(e) => Err(e),
         })
     }
