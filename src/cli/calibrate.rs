@@ -4,7 +4,8 @@
 //! (INTERFACES.md section 6; method in `docs/calibration.md`).
 
 use crate::config::{
-    AlignmentBody, AlignmentFile, AlignmentMethod, AlignmentStation, AnglesDeg, matrix_to_rows,
+    AlignmentBody, AlignmentFile, AlignmentMethod, AlignmentStation, AnglesDeg, Bounds,
+    matrix_to_rows,
 };
 use crate::core::calibration::joint::{JointOptions, JointSolution, OutlierKind, solve_joint};
 use crate::core::calibration::paper::{PaperSolution, solve_paper};
@@ -59,14 +60,20 @@ pub struct CalibrateArgs {
     #[arg(long, value_name = "TARGET.toml")]
     pub target: Option<PathBuf>,
     /// A row whose three point distances differ from the target geometry's
-    /// by more than this is rejected as not a rigid target (mm).
-    #[arg(long, value_name = "MM", default_value_t = 0.5)]
+    /// by more than this is rejected as not a rigid target, [0.001, 100] mm.
+    #[arg(long, value_name = "MM", default_value_t = 0.5, value_parser = super::number_in(RIGID_TOLERANCE_MM))]
     pub rigid_tolerance_mm: f64,
     /// Joint method: rows whose normalised residual exceeds this are named
-    /// and left out.
-    #[arg(long, value_name = "SIGMA", default_value_t = 5.0)]
+    /// and left out, [1, 1000].
+    #[arg(long, value_name = "SIGMA", default_value_t = 5.0, value_parser = super::number_in(OUTLIER_SIGMA))]
     pub outlier_sigma: f64,
 }
+
+/// `--rigid-tolerance-mm`.
+pub const RIGID_TOLERANCE_MM: Bounds = Bounds::closed(0.001, 100.0, "mm");
+
+/// `--outlier-sigma`: below 1 sigma most good rows would be outliers.
+pub const OUTLIER_SIGMA: Bounds = Bounds::closed(1.0, 1000.0, "");
 
 /// Column names of SESSION.csv, in the contract's order.
 pub const COLUMNS: [&str; 15] = [
@@ -802,17 +809,21 @@ fn outlier_lines(parsed: &ParsedSession, sol: &JointSolution) -> Vec<String> {
 
 /// Runs the calibration and prepares every output, writing nothing.
 pub fn calibrate(args: &CalibrateArgs) -> Result<CalibrationOutput, CliError> {
-    if !(args.rigid_tolerance_mm.is_finite() && args.rigid_tolerance_mm > 0.0) {
-        return Err(CliError::Usage(format!(
-            "--rigid-tolerance-mm {} must be a positive number",
-            args.rigid_tolerance_mm
-        )));
-    }
-    if !(args.outlier_sigma.is_finite() && args.outlier_sigma > 0.0) {
-        return Err(CliError::Usage(format!(
-            "--outlier-sigma {} must be a positive number",
-            args.outlier_sigma
-        )));
+    // Checked by the parser already; also for arguments built in code.
+    for (flag, value, bounds) in [
+        (
+            "--rigid-tolerance-mm",
+            args.rigid_tolerance_mm,
+            RIGID_TOLERANCE_MM,
+        ),
+        ("--outlier-sigma", args.outlier_sigma, OUTLIER_SIGMA),
+    ] {
+        if !bounds.contains(value) {
+            return Err(CliError::Usage(format!(
+                "{flag} {value}: out of range; expected {}",
+                bounds.describe()
+            )));
+        }
     }
     let target = read_target(args.target.as_deref())?;
     let text = read_text(&args.input, MAX_SESSION_BYTES)?;

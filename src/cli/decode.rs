@@ -18,8 +18,8 @@
 use std::io::{self, BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 
-use crate::config::LengthUnit;
 use crate::config::{AhrsProtocol, Mounting, TrackerProtocol};
+use crate::config::{Bounds, LengthUnit};
 use crate::core::engine::{AhrsSample, TrackerReport};
 use crate::core::time::Timestamp;
 use crate::error::CliError;
@@ -44,30 +44,36 @@ pub struct DecodeArgs {
     #[arg(long)]
     pub mounting: Option<Mounting>,
     /// Sample rate for devices without their own time: t_s is the packet
-    /// counter (or the sample index) divided by it.
-    #[arg(long, default_value_t = 100.0)]
+    /// counter (or the sample index) divided by it; [0.1, 100000] Hz.
+    #[arg(long, default_value_t = 100.0, value_parser = super::number_in(RATE_HZ))]
     pub rate_hz: f64,
-    /// Gravity added back to a free acceleration, m/s^2.
-    #[arg(long, default_value_t = G0)]
+    /// Gravity added back to a free acceleration, [0, 20] m/s^2.
+    #[arg(long, default_value_t = G0, value_parser = super::number_in(GRAVITY))]
     pub gravity: f64,
 }
+
+/// `--rate-hz`: from a WIT-motion's slowest output to far above any AHRS.
+pub const RATE_HZ: Bounds = Bounds::closed(0.1, 100_000.0, "Hz");
+
+/// `--gravity`.
+pub const GRAVITY: Bounds = Bounds::closed(0.0, 20.0, "m/s^2");
 
 /// Read size: large enough to be quick, small enough that a pipe from a
 /// live device shows rows as they come.
 const CHUNK: usize = 64 * 1024;
 
 pub fn run(args: &DecodeArgs) -> Result<(), CliError> {
-    if !(args.rate_hz.is_finite() && args.rate_hz > 0.0) {
-        return Err(CliError::Usage(format!(
-            "--rate-hz {}: expected a positive number",
-            args.rate_hz
-        )));
-    }
-    if !(args.gravity.is_finite() && (0.0..=20.0).contains(&args.gravity)) {
-        return Err(CliError::Usage(format!(
-            "--gravity {}: expected m/s^2 between 0 and 20",
-            args.gravity
-        )));
+    // Checked by the parser already; also for arguments built in code.
+    for (flag, value, bounds) in [
+        ("--rate-hz", args.rate_hz, RATE_HZ),
+        ("--gravity", args.gravity, GRAVITY),
+    ] {
+        if !bounds.contains(value) {
+            return Err(CliError::Usage(format!(
+                "{flag} {value}: out of range; expected {}",
+                bounds.describe()
+            )));
+        }
     }
     let reader: Box<dyn Read> = match &args.input {
         Some(path) => Box::new(
@@ -195,22 +201,29 @@ fn protocol_names() -> Vec<&'static str> {
 struct Timing {
     rate_hz: f64,
     index: u64,
+    /// Samples whose counter over the rate is no time stamp (beyond 292
+    /// years): left out and counted as bad frames.
+    untimed: u64,
 }
 
 impl Timing {
-    fn time_of(&mut self, d: &DeviceSample) -> Timestamp {
+    fn time_of(&mut self, d: &DeviceSample) -> Option<Timestamp> {
         let t = match d.time {
-            DeviceTime::Clock(t) => t,
+            DeviceTime::Clock(t) => Some(t),
             DeviceTime::Counter(c) => seconds_over_rate(c, self.rate_hz),
             DeviceTime::None => seconds_over_rate(self.index, self.rate_hz),
         };
         self.index += 1;
+        if t.is_none() {
+            self.untimed += 1;
+        }
         t
     }
 }
 
-fn seconds_over_rate(n: u64, rate_hz: f64) -> Timestamp {
-    Timestamp((n as f64 / rate_hz * 1e9).round() as i64)
+/// `n / rate_hz` seconds, `None` when that is beyond what nanoseconds hold.
+fn seconds_over_rate(n: u64, rate_hz: f64) -> Option<Timestamp> {
+    crate::config::nanos_from_secs(n as f64 / rate_hz).map(Timestamp)
 }
 
 fn decode_ahrs(
@@ -235,16 +248,17 @@ fn decode_ahrs(
     let mut timing = Timing {
         rate_hz: args.rate_hz,
         index: 0,
+        untimed: 0,
     };
     let mut write_error: Option<io::Error> = None;
     let mut write = |d: DeviceSample, writer: &mut AhrsWriter<_>| {
         if write_error.is_some() {
             return;
         }
-        let sample = AhrsSample {
-            t: timing.time_of(&d),
-            ..d.sample
+        let Some(t) = timing.time_of(&d) else {
+            return;
         };
+        let sample = AhrsSample { t, ..d.sample };
         if let Err(e) = writer.write(&sample) {
             write_error = Some(e);
         }
@@ -259,7 +273,10 @@ fn decode_ahrs(
     if let Some(e) = write_error.or(flushed.err()) {
         return write_failed(e);
     }
-    summary(&decoder.counters());
+    let mut counters = decoder.counters();
+    counters.samples -= timing.untimed.min(counters.samples);
+    counters.bad_frames += timing.untimed;
+    summary(&counters);
     Ok(())
 }
 
@@ -317,6 +334,7 @@ fn decode_emscon(args: &DecodeArgs, input: &mut Input, source: &str) -> Result<(
     // reflector positions, results with a failed status.
     let mut without_rows = 0u64;
     let mut last_t: Option<Timestamp> = None;
+    let mut untimed = 0u64;
     let mut write_error: Option<io::Error> = None;
     read_all(input, source, |piece| {
         let bytes = match piece {
@@ -342,8 +360,12 @@ fn decode_emscon(args: &DecodeArgs, input: &mut Input, source: &str) -> Result<(
                                 i64::from(point.time1) * 1_000_000_000
                                     + i64::from(point.time2) * 1_000,
                             )
+                        } else if let Some(t) = seconds_over_rate(index, args.rate_hz) {
+                            t
                         } else {
-                            seconds_over_rate(index, args.rate_hz)
+                            // No time stamp: left out, as a bad point.
+                            untimed += 1;
+                            continue;
                         };
                         last_t = Some(t);
                         rows += 1;
@@ -359,7 +381,7 @@ fn decode_emscon(args: &DecodeArgs, input: &mut Input, source: &str) -> Result<(
                     }
                 }
                 Decoded::Packet(Packet::Error { .. }) => {
-                    let t = Timestamp(last_t.map_or(0, |t| t.0 + 1_000));
+                    let t = Timestamp(last_t.map_or(0, |t| t.0.saturating_add(1_000)));
                     last_t = Some(t);
                     reports[0] = Some(TrackerReport { t, position: None });
                 }
@@ -388,7 +410,7 @@ fn decode_emscon(args: &DecodeArgs, input: &mut Input, source: &str) -> Result<(
     let c = decoder.counters();
     summary(&DecoderCounters {
         samples: rows,
-        bad_frames: c.bad_packets + desyncs,
+        bad_frames: c.bad_packets + desyncs + untimed,
         skipped_frames: c.skipped_packets + without_rows,
         ..DecoderCounters::default()
     });

@@ -7,6 +7,7 @@ use std::net::{SocketAddr, ToSocketAddrs};
 use std::time::{Duration, Instant};
 
 use crate::client::{ClientError, Malformed, Received, Subscriber};
+use crate::config::Bounds;
 use crate::error::CliError;
 use crate::protocol::telegram::{MalformedCounters, PoseTelegram};
 
@@ -26,34 +27,40 @@ pub struct ListenArgs {
     /// address (or the first of --bind's family).
     #[arg(value_name = "ADDR")]
     pub addr: String,
-    /// Exit 0 after printing N telegrams.
+    /// Exit 0 after printing N telegrams (0 to 2^64 - 1).
     #[arg(long, value_name = "N")]
     pub count: Option<u64>,
-    /// Exit this long after subscribing (fractions allowed).
-    #[arg(long, value_name = "SECONDS")]
+    /// Exit this long after subscribing (fractions allowed), [0, 1000000000] s.
+    #[arg(long, value_name = "SECONDS", value_parser = super::number_in(DURATION_S))]
     pub duration: Option<f64>,
     /// Local address of the receiving socket, ip:port (default: an
     /// ephemeral port on every interface of the daemon's address family).
     #[arg(long, value_name = "ADDR")]
     pub bind: Option<SocketAddr>,
-    /// Renew the lease every S seconds; keep it well under the daemon's
-    /// output.lease_s (10 s by default).
-    #[arg(long = "renew-s", value_name = "S", default_value_t = 3.0)]
+    /// Renew the lease every S seconds, [0.01, 3600]; keep it well under
+    /// the daemon's output.lease_s (10 s by default).
+    #[arg(long = "renew-s", value_name = "S", default_value_t = 3.0, value_parser = super::number_in(RENEW_S))]
     pub renew_s: f64,
 }
 
-fn seconds(option: &str, s: f64, allow_zero: bool) -> Result<Duration, CliError> {
-    let ok = s.is_finite() && (s > 0.0 || (allow_zero && s == 0.0));
-    ok.then(|| Duration::try_from_secs_f64(s).ok())
+/// `--duration`: up to about 31 years, so that the end is a time the
+/// clock can hold.
+pub const DURATION_S: Bounds = Bounds::closed(0.0, 1e9, "s");
+
+/// `--renew-s`: not a flood of renewals, and no longer than the longest
+/// lease (`output.lease_s` is at most a day).
+pub const RENEW_S: Bounds = Bounds::closed(0.01, 3600.0, "s");
+
+/// `s` seconds of a flag already checked against `bounds`, as a Duration.
+fn seconds(option: &str, s: f64, bounds: Bounds) -> Result<Duration, CliError> {
+    bounds
+        .contains(s)
+        .then(|| Duration::try_from_secs_f64(s).ok())
         .flatten()
         .ok_or_else(|| {
-            let want = if allow_zero {
-                "zero or more"
-            } else {
-                "more than zero"
-            };
             CliError::Usage(format!(
-                "{option}: expected a number of seconds, {want}, got {s}"
+                "{option} {s}: out of range; expected {}",
+                bounds.describe()
             ))
         })
 }
@@ -81,9 +88,9 @@ fn resolve(addr: &str, bind: Option<SocketAddr>) -> Result<SocketAddr, CliError>
 pub fn run(args: &ListenArgs) -> Result<(), CliError> {
     let duration = args
         .duration
-        .map(|s| seconds("--duration", s, true))
+        .map(|s| seconds("--duration", s, DURATION_S))
         .transpose()?;
-    let renew = seconds("--renew-s", args.renew_s, false)?;
+    let renew = seconds("--renew-s", args.renew_s, RENEW_S)?;
     let daemon = resolve(&args.addr, args.bind)?;
     let mut sub = Subscriber::connect(daemon, args.bind).map_err(|e| {
         let at = args.bind.map_or(String::new(), |b| format!(" on {b}"));
@@ -155,7 +162,9 @@ fn stream(
     duration: Option<Duration>,
 ) -> Result<(), CliError> {
     let daemon = sub.daemon();
-    let end = duration.map(|d| Instant::now() + d);
+    // Within --duration's range the end always fits the clock; were it
+    // not, there would be no end rather than a panic.
+    let end = duration.and_then(|d| Instant::now().checked_add(d));
     let stdout = io::stdout();
     let mut out = BufWriter::new(stdout.lock());
     let mut numbers = zmij::Buffer::new();
@@ -475,12 +484,18 @@ mod tests {
 
     #[test]
     fn usage_checks() {
-        assert!(seconds("--duration", 0.0, true).is_ok());
-        assert!(seconds("--renew-s", 0.0, false).is_err());
-        for bad in [-1.0, f64::NAN, f64::INFINITY, 1e300] {
-            let e = seconds("--duration", bad, true).unwrap_err();
+        assert!(seconds("--duration", 0.0, DURATION_S).is_ok());
+        assert!(seconds("--duration", 1e9, DURATION_S).is_ok());
+        assert!(seconds("--renew-s", 0.0, RENEW_S).is_err());
+        for bad in [-1.0, f64::NAN, f64::INFINITY, 1e300, 1e19, 1.000001e9] {
+            let e = seconds("--duration", bad, DURATION_S).unwrap_err();
             assert_eq!(e.exit_code(), 2);
         }
+        // The parser clap runs: the same ranges, the range in the message.
+        let parse = crate::cli::number_in(DURATION_S);
+        assert_eq!(parse("2.5"), Ok(2.5));
+        assert!(parse("1e19").unwrap_err().contains("[0, 1000000000] s"));
+        assert!(parse("nan").is_err() && parse("x").is_err());
         assert_eq!(
             resolve("127.0.0.1:7700", None).unwrap(),
             "127.0.0.1:7700".parse().unwrap()

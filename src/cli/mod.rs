@@ -11,6 +11,7 @@ pub mod session_sim;
 pub mod simulate;
 pub mod status;
 
+use crate::config::Bounds;
 use crate::error::CliError;
 use clap::{Parser, Subcommand};
 
@@ -158,4 +159,39 @@ pub fn refuse_overwriting(
         }
     }
     Ok(())
+}
+
+/// A `value_parser` for a number flag with a documented range: a value
+/// that is not a number, or outside the range, is a usage error (exit 2)
+/// that gives the range.
+pub fn number_in(
+    bounds: Bounds,
+) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    move |text: &str| {
+        let x: f64 = text
+            .trim()
+            .parse()
+            .map_err(|_| format!("not a number; expected {}", bounds.describe()))?;
+        if bounds.contains(x) {
+            Ok(x)
+        } else {
+            Err(format!("out of range; expected {}", bounds.describe()))
+        }
+    }
+}
+
+/// A `value_parser` for a whole-number flag from `min` to `max`.
+pub fn count_in(
+    min: usize,
+    max: usize,
+) -> impl Fn(&str) -> Result<usize, String> + Clone + Send + Sync + 'static {
+    move |text: &str| match text.trim().parse::<usize>() {
+        Ok(n) if (min..=max).contains(&n) => Ok(n),
+        Ok(_) => Err(format!(
+            "out of range; expected an integer in [{min}, {max}]"
+        )),
+        Err(_) => Err(format!(
+            "not a whole number; expected an integer in [{min}, {max}]"
+        )),
+    }
 }

@@ -3,6 +3,7 @@
 //! on it and compare ALIGN.toml with the truth.
 
 use super::calibrate::read_target;
+use crate::config::Bounds;
 use crate::error::CliError;
 use crate::sim::session::{Fault, SessionSimSpec, SimulatedSession, Turning, simulate_session};
 use std::path::PathBuf;
@@ -39,19 +40,20 @@ pub struct SessionSimArgs {
     /// --noiseless the paper method is then exact).
     #[arg(long)]
     pub levelled: bool,
-    /// Largest angle between a placement's b axis and the vertical, deg.
-    #[arg(long, value_name = "DEG", default_value_t = 1.0)]
+    /// Largest angle between a placement's b axis and the vertical,
+    /// [0, 10] deg.
+    #[arg(long, value_name = "DEG", default_value_t = 1.0, value_parser = super::number_in(PLACEMENT_TILT_DEG))]
     pub placement_tilt_deg: f64,
-    /// Turntable stops per placement.
-    #[arg(long, default_value_t = 40)]
+    /// Turntable stops per placement, 3 to 3600.
+    #[arg(long, default_value_t = 40, value_parser = super::count_in(MIN_STOPS, MAX_STOPS))]
     pub stops: usize,
-    /// Turntable step, deg.
-    #[arg(long, value_name = "DEG", default_value_t = 9.0)]
+    /// Turntable step, [0.01, 360] deg.
+    #[arg(long, value_name = "DEG", default_value_t = 9.0, value_parser = super::number_in(STEP_DEG))]
     pub step_deg: f64,
     #[arg(long, value_enum, default_value_t = TurningArg::Random)]
     pub turning: TurningArg,
-    /// Poses measured from the second station.
-    #[arg(long, default_value_t = 12)]
+    /// Poses measured from the second station, 0 to 10000.
+    #[arg(long, default_value_t = 12, value_parser = super::count_in(0, MAX_POSES))]
     pub poses: usize,
     /// Also bump the target at this pose (1-based step): its AHRS reading is
     /// off by 1 deg, an outlier for the joint method to name.
@@ -62,31 +64,45 @@ pub struct SessionSimArgs {
     pub target: Option<PathBuf>,
 }
 
+/// `--placement-tilt-deg`.
+pub const PLACEMENT_TILT_DEG: Bounds = Bounds::closed(0.0, 10.0, "deg");
+/// `--step-deg`.
+pub const STEP_DEG: Bounds = Bounds::closed(0.01, 360.0, "deg");
+/// `--stops`: at least a circle's three points; at most a stop every 0.1
+/// deg (the session is held in memory).
+pub const MIN_STOPS: usize = 3;
+pub const MAX_STOPS: usize = 3600;
+/// `--poses`.
+pub const MAX_POSES: usize = 10_000;
+
 impl SessionSimArgs {
     /// The simulation these arguments describe.
     pub fn spec(&self) -> Result<SessionSimSpec, CliError> {
-        let positive = |v: f64, name: &str| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(CliError::Usage(format!(
-                    "--{name} {v} must be a positive number"
-                )))
+        // Checked by the parser already; also for arguments built in code.
+        for (flag, value, bounds) in [
+            ("--step-deg", self.step_deg, STEP_DEG),
+            (
+                "--placement-tilt-deg",
+                self.placement_tilt_deg,
+                PLACEMENT_TILT_DEG,
+            ),
+        ] {
+            if !bounds.contains(value) {
+                return Err(CliError::Usage(format!(
+                    "{flag} {value}: out of range; expected {}",
+                    bounds.describe()
+                )));
             }
-        };
-        positive(self.step_deg, "step-deg")?;
-        if !(self.placement_tilt_deg.is_finite() && (0.0..=10.0).contains(&self.placement_tilt_deg))
-        {
-            return Err(CliError::Usage(format!(
-                "--placement-tilt-deg {} must be between 0 and 10",
-                self.placement_tilt_deg
-            )));
         }
-        if self.stops < 3 {
-            return Err(CliError::Usage(format!(
-                "--stops {} must be at least 3 (a circle)",
-                self.stops
-            )));
+        for (flag, value, min, max) in [
+            ("--stops", self.stops, MIN_STOPS, MAX_STOPS),
+            ("--poses", self.poses, 0, MAX_POSES),
+        ] {
+            if !(min..=max).contains(&value) {
+                return Err(CliError::Usage(format!(
+                    "{flag} {value}: out of range; expected an integer in [{min}, {max}]"
+                )));
+            }
         }
         let mut spec = SessionSimSpec::paper(self.seed);
         spec.target = read_target(self.target.as_deref())?;

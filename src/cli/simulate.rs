@@ -66,10 +66,10 @@ pub struct SimulateArgs {
     /// With --serve: a symbolic link kept pointing at the AHRS pseudo-terminal.
     #[arg(long, value_name = "PATH", conflicts_with = "out")]
     pub ahrs_link: Option<PathBuf>,
-    /// With --serve: override the scenario's AHRS rate, Hz.
+    /// With --serve: override the scenario's AHRS rate, [1, 2000] Hz.
     #[arg(long, value_name = "HZ", value_parser = parse_rate, conflicts_with = "out")]
     pub ahrs_rate_hz: Option<f64>,
-    /// With --serve: override the scenario's tracker rate, Hz.
+    /// With --serve: override the scenario's tracker rate, [1, 2000] Hz.
     #[arg(long, value_name = "HZ", value_parser = parse_rate, conflicts_with = "out")]
     pub tracker_rate_hz: Option<f64>,
     /// With --serve: play the scenario once and exit at its end (default: loop).
@@ -85,10 +85,7 @@ pub struct SimulateArgs {
 /// A rate for `--ahrs-rate-hz` / `--tracker-rate-hz`: the range the
 /// `[simulator]` config accepts.
 fn parse_rate(s: &str) -> Result<f64, String> {
-    match s.trim().parse::<f64>() {
-        Ok(x) if (1.0..=2000.0).contains(&x) => Ok(x),
-        _ => Err(format!("{s:?} is not a rate from 1 to 2000 Hz")),
-    }
+    super::number_in(crate::config::ranges::SIMULATOR_RATE)(s)
 }
 
 fn parse_tracker_protocol(s: &str) -> Result<TrackerProtocol, String> {
