@@ -139,8 +139,14 @@ pub struct KeyRange {
 impl KeyRange {
     /// The message for a value outside the range.
     pub fn out_of_range(&self, value: impl fmt::Display) -> String {
+        // "an integer, at least 0"; "a rate in [0.1, 10000] Hz".
+        let join = if self.bounds.max == f64::INFINITY {
+            ","
+        } else {
+            " in"
+        };
         format!(
-            "{value} is out of range; expected {} in {}",
+            "{value} is out of range; expected {}{join} {}",
             self.what,
             self.bounds.describe()
         )
@@ -3640,6 +3646,20 @@ destinations = ["1.2.3.4"]
                 r.key
             );
         }
+    }
+
+    #[test]
+    fn messages_say_the_range() {
+        let e = one_error(&format!("{MINIMAL}[simulator]\nseed = -1\n"));
+        assert_eq!(
+            e.message,
+            "-1 is out of range; expected an integer, at least 0"
+        );
+        let e = one_error(&format!("{MINIMAL}[output]\nrate_hz = 1e-300\n"));
+        assert_eq!(
+            e.to_string(),
+            "test.toml:7:11: output.rate_hz: 1e-300 is out of range; expected a rate in [0.1, 10000] Hz"
+        );
     }
 
     #[test]
