@@ -827,42 +827,30 @@ fn an_output_that_is_an_input_is_refused_and_the_input_kept() {
     }
     // --plot over --output, before and after the output exists.
     let out = dir.join("out.csv");
-    let o = run(
-        &[
-            "replay",
-            "--config",
-            s(&config),
-            "--ahrs",
-            s(&a),
-            "--tracker",
-            s(&t),
-            "--output",
-            s(&out),
-            "--plot",
-            &format!("{}/./out.csv", dir.display()),
-        ],
-        Stdin::Null,
-    );
-    assert_refused(&o, &["--plot", "is the same file as --output"]);
-    assert!(!out.exists());
-    std::fs::write(&out, "x").unwrap();
-    let o = run(
-        &[
-            "replay",
-            "--config",
-            s(&config),
-            "--ahrs",
-            s(&a),
-            "--tracker",
-            s(&t),
-            "--output",
-            s(&out),
-            "--plot",
-            s(&out),
-        ],
-        Stdin::Null,
-    );
-    assert_refused(&o, &["--plot", "is the same file as --output"]);
+    let dotted_out = format!("{}/./out.csv", dir.display());
+    for plot in [dotted_out.as_str(), s(&out)] {
+        let o = run(
+            &[
+                "replay",
+                "--config",
+                s(&config),
+                "--ahrs",
+                s(&a),
+                "--tracker",
+                s(&t),
+                "--output",
+                s(&out),
+                "--plot",
+                plot,
+            ],
+            Stdin::Null,
+        );
+        assert_refused(&o, &["--plot", "is the same file as --output"]);
+        if plot == dotted_out {
+            assert!(!out.exists(), "a refused replay wrote its output");
+            std::fs::write(&out, "x").unwrap();
+        }
+    }
     // calibrate's output over its session.
     let session = dir.join("session.csv");
     assert_eq!(
