@@ -974,7 +974,8 @@ fn a_recording_replays_to_the_telegrams_sent() {
         "no dead reckoning through the occlusion: {modes:?}"
     );
 
-    let (a_csv, t_csv) = (rec.join("A.csv"), rec.join("T.csv"));
+    let session = support::recording_session(&rec);
+    let (a_csv, t_csv) = (session.join("A.csv"), session.join("T.csv"));
     for (f, header) in [
         (&a_csv, "t_s,heading_deg,pitch_deg,roll_deg,f_x,f_y,f_z"),
         (&t_csv, "t_s,x_mm,y_mm,z_mm,status"),

@@ -459,7 +459,12 @@ fn sessions_replay_live_through_the_daemon() {
         // reads when the live daemon opened the device a little later
         // than the recording's did).
         let recorded = rows(&std::fs::read_to_string(dir.join("A.csv")).unwrap());
-        let replayed = rows(&std::fs::read_to_string(scratch.join("rec/A.csv")).unwrap());
+        let replayed = rows(
+            &std::fs::read_to_string(
+                support::recording_session(&scratch.join("rec")).join("A.csv"),
+            )
+            .unwrap(),
+        );
         assert!(
             stats.ahrs_records_dropped <= 5,
             "{}: {stats:?}",
@@ -631,6 +636,13 @@ fn record_sessions() {
         let (status, _) = daemon.stop();
         assert!(status.success());
         devices.stop();
+        // The daemon recorded into a session directory of its own: its
+        // files become the session's.
+        let recorded = support::recording_session(&dir);
+        for name in ["ahrs.cap", "tracker.cap", "A.csv", "T.csv"] {
+            std::fs::rename(recorded.join(name), dir.join(name)).unwrap();
+        }
+        std::fs::remove_dir(&recorded).unwrap();
         // The provenance into the captures' and recordings' headers.
         let header: String = session
             .provenance()

@@ -304,6 +304,25 @@ pub fn summary(samples: &[Sample]) -> String {
             s.label("reason").unwrap_or("?").to_string()
         }),
     );
+    let recording: Vec<String> = m
+        .family("trackfuse_record_ok")
+        .map(|s| {
+            let name = s.label("recorder").unwrap_or("?");
+            let errors = m.get("trackfuse_record_write_errors_total", &[("recorder", name)]);
+            format!(
+                "{name} {}{}",
+                if s.value == 1.0 { "ok" } else { "FAILING" },
+                if errors > 0.0 {
+                    format!(" ({errors} write errors)")
+                } else {
+                    String::new()
+                }
+            )
+        })
+        .collect();
+    if !recording.is_empty() {
+        row(&mut out, "recording", recording.join(", "));
+    }
     let count = m.one("trackfuse_fix_nis_count");
     let innovations = if count > 0.0 {
         let below_95 = m.get("trackfuse_fix_nis_bucket", &[("le", "7.815")]);
@@ -342,13 +361,20 @@ mod tests {
 
     #[test]
     fn summary_names_mode_rates_and_nonzero_drops() {
-        let text = "# HELP x x\ntrackfuse_build_info{version=\"9.9\"} 1\ntrackfuse_uptime_seconds 3723.5\ntrackfuse_mode{mode=\"invalid\"} 0\ntrackfuse_mode{mode=\"tracker\"} 1\ntrackfuse_fix_age_seconds 0.004\ntrackfuse_ahrs_rate_hertz 200\ntrackfuse_subscribers 2\ntrackfuse_dropped_total{reason=\"send_error\"} 0\ntrackfuse_dropped_total{reason=\"fix_outside_gate\"} 3\ntrackfuse_mode_transitions_total{from=\"tracker\",to=\"dead_reckoning\"} 2\ntrackfuse_fix_nis_count 10\ntrackfuse_fix_nis_sum 30\ntrackfuse_fix_nis_bucket{le=\"7.815\"} 9\n";
+        let text = "# HELP x x\ntrackfuse_build_info{version=\"9.9\"} 1\ntrackfuse_uptime_seconds 3723.5\ntrackfuse_mode{mode=\"invalid\"} 0\ntrackfuse_mode{mode=\"tracker\"} 1\ntrackfuse_fix_age_seconds 0.004\ntrackfuse_ahrs_rate_hertz 200\ntrackfuse_subscribers 2\ntrackfuse_dropped_total{reason=\"send_error\"} 0\ntrackfuse_dropped_total{reason=\"fix_outside_gate\"} 3\ntrackfuse_mode_transitions_total{from=\"tracker\",to=\"dead_reckoning\"} 2\ntrackfuse_fix_nis_count 10\ntrackfuse_fix_nis_sum 30\ntrackfuse_fix_nis_bucket{le=\"7.815\"} 9\ntrackfuse_dropped_total{reason=\"log_line\"} 12\ntrackfuse_record_ok{recorder=\"fused\"} 0\ntrackfuse_record_write_errors_total{recorder=\"fused\"} 4\n";
         let s = summary(&parse_exposition(text).unwrap());
         assert!(s.contains("trackfuse 9.9, up 1h 02m 03s"), "{s}");
         assert!(s.contains("tracker (last fix 0.004 s ago"), "{s}");
         assert!(s.contains("200 Hz"), "{s}");
         assert!(s.contains("2 subscribers"), "{s}");
-        assert!(s.contains("drops         fix_outside_gate 3\n"), "{s}");
+        assert!(
+            s.contains("drops         fix_outside_gate 3, log_line 12\n"),
+            "{s}"
+        );
+        assert!(
+            s.contains("recording     fused FAILING (4 write errors)\n"),
+            "{s}"
+        );
         assert!(s.contains("tracker->dead_reckoning 2"), "{s}");
         assert!(s.contains("NIS mean 3.00"), "{s}");
         assert!(s.contains("90.0 % <= 7.815"), "{s}");

@@ -7,9 +7,8 @@
 //! never reaches a source. A read is copied into fixed-size chunks, so
 //! nothing is allocated per read either.
 
-use std::fs::File;
-use std::io::{self, BufWriter};
-use std::path::Path;
+use std::io;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
@@ -19,7 +18,8 @@ use std::time::{Duration, Instant};
 use crate::core::time::Timestamp;
 use crate::files::capture::{CaptureSource, CaptureWriter, MAX_DATA_PER_RECORD};
 use crate::service::recorder::join_writer;
-use crate::service::status::{Metrics, Status};
+use crate::service::recording::{REOPEN_INTERVAL, RecordingFile, Session, WriterHealth};
+use crate::service::status::{Metrics, RECORD_RAW, Status};
 
 /// Chunks the channel holds: 2048 x 256 bytes, half a megabyte, several
 /// seconds of any device.
@@ -100,38 +100,34 @@ pub struct CaptureRecorder {
     thread: Option<JoinHandle<io::Result<()>>>,
 }
 
+/// What the capture files' headers say.
+#[derive(Debug, Clone)]
+pub struct CaptureHeaders {
+    pub ahrs_protocol: String,
+    pub tracker_protocol: String,
+    /// The tracker's `text` unit, as a `unit` comment line.
+    pub tracker_unit: String,
+    pub provenance: String,
+}
+
 impl CaptureRecorder {
-    /// Creates `dir/ahrs.cap` and `dir/tracker.cap` with their headers
+    /// Starts the writer, which makes `ahrs.cap` and `tracker.cap` in the
+    /// session directory (see `recording`) with their headers
     /// (`provenance` as a comment line in each; the tracker's with a
-    /// `unit` line for its `text` protocol) and starts the writer; returns
-    /// it with a tap for each source.
+    /// `unit` line for its `text` protocol); returns it with a tap for
+    /// each source. Touches no disk itself.
     pub fn start(
-        dir: &Path,
-        ahrs_protocol: &str,
-        tracker_protocol: &str,
-        tracker_unit: &str,
-        provenance: &str,
+        session: Arc<Session>,
+        headers: CaptureHeaders,
         status: Arc<Status>,
     ) -> io::Result<(Self, CaptureTap, CaptureTap)> {
-        std::fs::create_dir_all(dir)?;
-        let open = |source: CaptureSource, protocol: &str, comments: &[&str]| -> io::Result<_> {
-            let file = BufWriter::new(File::create(dir.join(source.file_name()))?);
-            CaptureWriter::new(file, source, protocol, comments)
-        };
-        let ahrs = open(CaptureSource::Ahrs, ahrs_protocol, &[provenance])?;
-        let unit = format!("unit {tracker_unit}");
-        let tracker = open(
-            CaptureSource::Tracker,
-            tracker_protocol,
-            &[provenance, &unit],
-        )?;
         let (tx, rx) = sync_channel(CAPTURE_CHANNEL);
         let stop = Arc::new(AtomicBool::new(false));
         let thread = {
-            let stop = stop.clone();
+            let (stop, status) = (stop.clone(), status.clone());
             std::thread::Builder::new()
                 .name("trackfuse-capture".into())
-                .spawn(move || write_chunks(rx, &stop, ahrs, tracker))?
+                .spawn(move || write_chunks(rx, &stop, &session, &headers, &status))?
         };
         let tap = |source| CaptureTap {
             source,
@@ -168,50 +164,142 @@ impl Drop for CaptureRecorder {
     }
 }
 
-fn write_chunks(
-    rx: Receiver<Chunk>,
-    stop: &AtomicBool,
-    mut ahrs: CaptureWriter<BufWriter<File>>,
-    mut tracker: CaptureWriter<BufWriter<File>>,
-) -> io::Result<()> {
-    let mut last_flush = Instant::now();
-    let write = |chunk: Chunk,
-                 ahrs: &mut CaptureWriter<_>,
-                 tracker: &mut CaptureWriter<_>|
-     -> io::Result<()> {
-        let w = match chunk.source {
-            CaptureSource::Ahrs => ahrs,
-            CaptureSource::Tracker => tracker,
+/// The open captures of a session.
+struct Files {
+    dir: PathBuf,
+    ahrs_file: RecordingFile,
+    tracker_file: RecordingFile,
+    ahrs: CaptureWriter<RecordingFile>,
+    tracker: CaptureWriter<RecordingFile>,
+}
+
+impl Files {
+    fn open(session: &Session, h: &CaptureHeaders) -> io::Result<Self> {
+        let dir = session.dir()?;
+        let ahrs_file = RecordingFile::create(&dir, CaptureSource::Ahrs.file_name())?;
+        let tracker_file = RecordingFile::create(&dir, CaptureSource::Tracker.file_name())?;
+        let unit = format!("unit {}", h.tracker_unit);
+        Ok(Self {
+            ahrs: CaptureWriter::new(
+                ahrs_file.clone(),
+                CaptureSource::Ahrs,
+                &h.ahrs_protocol,
+                &[&h.provenance],
+            )?,
+            tracker: CaptureWriter::new(
+                tracker_file.clone(),
+                CaptureSource::Tracker,
+                &h.tracker_protocol,
+                &[&h.provenance, &unit],
+            )?,
+            ahrs_file,
+            tracker_file,
+            dir,
+        })
+    }
+
+    fn write(&mut self, chunk: &Chunk) -> bool {
+        let (w, file) = match chunk.source {
+            CaptureSource::Ahrs => (&mut self.ahrs, &self.ahrs_file),
+            CaptureSource::Tracker => (&mut self.tracker, &self.tracker_file),
         };
-        match chunk.kind {
+        if !file.has_room() {
+            return false;
+        }
+        let written = match chunk.kind {
             ChunkKind::Open => w.open(chunk.t),
             ChunkKind::Close => w.close(chunk.t),
             ChunkKind::Data => w.data(chunk.t, &chunk.bytes[..usize::from(chunk.len)]),
+        };
+        if written.is_ok() {
+            file.note_row();
+        }
+        written.is_ok()
+    }
+
+    fn flush(&mut self) -> Result<(), (PathBuf, io::Error)> {
+        let a = self.ahrs.flush().map_err(|e| (self.ahrs_file.path(), e));
+        let t = self
+            .tracker
+            .flush()
+            .map_err(|e| (self.tracker_file.path(), e));
+        a.and(t)
+    }
+
+    fn rows_pending(&self) -> u64 {
+        self.ahrs_file.rows_pending() + self.tracker_file.rows_pending()
+    }
+}
+
+fn write_chunks(
+    rx: Receiver<Chunk>,
+    stop: &AtomicBool,
+    session: &Session,
+    headers: &CaptureHeaders,
+    status: &Status,
+) -> io::Result<()> {
+    let mut health = WriterHealth::new("device capture", &status.metrics.record[RECORD_RAW]);
+    let mut files: Option<Files> = None;
+    let mut next_open = Instant::now();
+    let mut last_flush = Instant::now();
+    let put = |chunk: Chunk, files: &mut Option<Files>, health: &mut WriterHealth<'_>| {
+        if !files.as_mut().is_some_and(|f| f.write(&chunk)) {
+            health.lost(1);
         }
     };
     loop {
+        if files.is_none() && Instant::now() >= next_open {
+            match Files::open(session, headers) {
+                Ok(f) => {
+                    health.opened(&f.dir);
+                    files = Some(f);
+                }
+                Err(e) => {
+                    health.open_failed(session.base(), &e);
+                    next_open = Instant::now() + REOPEN_INTERVAL;
+                }
+            }
+        }
         if stop.load(Ordering::Relaxed) {
             // What is queued, then no more.
             while let Ok(chunk) = rx.try_recv() {
-                write(chunk, &mut ahrs, &mut tracker)?;
+                put(chunk, &mut files, &mut health);
             }
             break;
         }
         match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(chunk) => write(chunk, &mut ahrs, &mut tracker)?,
+            Ok(chunk) => put(chunk, &mut files, &mut health),
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
         }
         if last_flush.elapsed() >= Duration::from_secs(1) {
-            ahrs.flush()?;
-            tracker.flush()?;
+            if let Some(f) = &mut files {
+                match f.flush() {
+                    Ok(()) => health.flushed(),
+                    Err((path, e)) => health.write_failed(&path, &e),
+                }
+            }
             last_flush = Instant::now();
         }
     }
-    for w in [ahrs, tracker] {
-        w.into_inner().into_inner()?.sync_all()?;
+    let Some(mut f) = files else { return Ok(()) };
+    match f.flush() {
+        Ok(()) => {
+            f.ahrs_file.sync()?;
+            f.tracker_file.sync()
+        }
+        Err((path, e)) => {
+            health.lost(f.rows_pending());
+            Err(io::Error::new(
+                e.kind(),
+                format!(
+                    "{}: {e}; {} records not written",
+                    path.display(),
+                    f.rows_pending()
+                ),
+            ))
+        }
     }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -221,17 +309,18 @@ mod tests {
 
     #[test]
     fn reads_become_records_and_a_full_channel_is_counted() {
-        let dir = std::env::temp_dir().join(format!("trackfuse-capture-{}", std::process::id()));
+        let base = std::env::temp_dir().join(format!("trackfuse-capture-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
         let status = Arc::new(Status::default());
-        let (rec, ahrs, tracker) = CaptureRecorder::start(
-            &dir,
-            "xsens-mtdata2",
-            "text",
-            "mm",
-            "a test",
-            status.clone(),
-        )
-        .unwrap();
+        let session = Arc::new(Session::new(&base));
+        let headers = CaptureHeaders {
+            ahrs_protocol: "xsens-mtdata2".into(),
+            tracker_protocol: "text".into(),
+            tracker_unit: "mm".into(),
+            provenance: "a test".into(),
+        };
+        let (rec, ahrs, tracker) =
+            CaptureRecorder::start(session.clone(), headers, status.clone()).unwrap();
         ahrs.open(Timestamp(1_000));
         let long: Vec<u8> = (0..=255u8).cycle().take(700).collect();
         ahrs.data(Timestamp(2_000), &long);
@@ -240,6 +329,7 @@ mod tests {
         tracker.close(Timestamp(3_000));
         ahrs.close(Timestamp(4_000));
         rec.finish().unwrap();
+        let dir = session.dir().unwrap();
         let a = read_capture_file(&dir.join("ahrs.cap")).unwrap();
         assert_eq!(a.protocol, "xsens-mtdata2");
         assert_eq!(a.comments, ["a test"]);
@@ -258,6 +348,6 @@ mod tests {
         // The writer gone, a tap counts instead of blocking.
         ahrs.data(Timestamp(5_000), b"late");
         assert_eq!(Metrics::get(&status.metrics.record_drops), 1);
-        std::fs::remove_dir_all(&dir).unwrap();
+        std::fs::remove_dir_all(&base).unwrap();
     }
 }

@@ -23,7 +23,7 @@ use crate::core::rewind::RewindingEngine;
 use crate::error::CliError;
 use crate::protocol::subscriptions::SubscriptionTable;
 use crate::service::ahrs_serial::{self, AhrsSettings};
-use crate::service::capture::CaptureRecorder;
+use crate::service::capture::{CaptureHeaders, CaptureRecorder};
 use crate::service::clock::HostClock;
 use crate::service::fusion::{FusionSettings, FusionTask};
 use crate::service::notify::{Notifier, Watchdog};
@@ -55,6 +55,8 @@ pub fn run(config: Config, config_path: &Path) -> Result<(), CliError> {
         .map_err(|e| CliError::Runtime(anyhow!("cannot start the runtime: {e}")))?;
     let result = runtime.block_on(serve(config, config_path.to_path_buf()));
     runtime.shutdown_timeout(Duration::from_millis(200));
+    // The last lines out, unless stderr is stuck (then at most 0.5 s).
+    logging::flush();
     result.map_err(CliError::Runtime)
 }
 
@@ -111,37 +113,50 @@ async fn serve(config: Config, config_path: PathBuf) -> anyhow::Result<()> {
     let publisher = Publisher::new(socket, table, &config.output, clock, status.clone())?;
     let listen = publisher.local_addr()?;
 
-    let recorder = match &config.record {
-        Some(r) => {
+    // A file-size limit (LimitFSIZE=, ulimit -f) sends SIGXFSZ to a write
+    // past it, whose default action kills the process: handled, the write
+    // fails with EFBIG instead, and the recorder counts and retries it
+    // like a full disk.
+    let mut xfsz =
+        signal(SignalKind::from_raw(nix::libc::SIGXFSZ)).context("cannot handle SIGXFSZ")?;
+    tokio::spawn(async move { while xfsz.recv().await.is_some() {} });
+
+    // The recorders make their session directory on their own threads: a
+    // directory that cannot be made is their warning and a health gauge,
+    // never a reason not to start.
+    let session = config
+        .record
+        .as_ref()
+        .map(|r| Arc::new(crate::service::recording::Session::new(&r.dir)));
+    let recorder = match &session {
+        Some(session) => {
             let provenance = format!(
                 "recorded by trackfuse {} run --config {}; times are the daemon's (UNIX s on the monotonic clock)",
                 env!("CARGO_PKG_VERSION"),
                 config_path.display()
             );
-            let rec = Recorder::start(&r.dir, &provenance, status.clone())
-                .with_context(|| format!("cannot record into {}", r.dir.display()))?;
-            tracing::info!("recording into {}", r.dir.display());
-            Some(rec)
+            Some(
+                Recorder::start(session.clone(), &provenance, status.clone())
+                    .context("cannot start the recorder thread")?,
+            )
         }
         None => None,
     };
 
-    let (capture, ahrs_tap, tracker_tap) = match &config.record {
-        Some(r) if r.raw => {
-            let provenance = format!(
-                "recorded by trackfuse {} run --config {}",
-                env!("CARGO_PKG_VERSION"),
-                config_path.display()
-            );
-            let (rec, a, t) = CaptureRecorder::start(
-                &r.dir,
-                config.ahrs.protocol.as_str(),
-                config.tracker.protocol.as_str(),
-                config.tracker.unit.as_str(),
-                &provenance,
-                status.clone(),
-            )
-            .with_context(|| format!("cannot record captures into {}", r.dir.display()))?;
+    let (capture, ahrs_tap, tracker_tap) = match (&config.record, &session) {
+        (Some(r), Some(session)) if r.raw => {
+            let headers = CaptureHeaders {
+                ahrs_protocol: config.ahrs.protocol.as_str().to_string(),
+                tracker_protocol: config.tracker.protocol.as_str().to_string(),
+                tracker_unit: config.tracker.unit.as_str().to_string(),
+                provenance: format!(
+                    "recorded by trackfuse {} run --config {}",
+                    env!("CARGO_PKG_VERSION"),
+                    config_path.display()
+                ),
+            };
+            let (rec, a, t) = CaptureRecorder::start(session.clone(), headers, status.clone())
+                .context("cannot start the capture thread")?;
             (Some(rec), Some(a), Some(t))
         }
         _ => (None, None, None),
@@ -264,13 +279,18 @@ async fn serve(config: Config, config_path: PathBuf) -> anyhow::Result<()> {
         .and_then(Result::ok)
         .flatten();
     publisher_task.abort();
+    // A recording that could not be completed (the disk still full) is
+    // logged with what was lost; it does not make the stop a failure.
     if let Some(r) = recorder {
         let dir = r.dir().to_path_buf();
-        r.finish()
-            .with_context(|| format!("recording into {} incomplete", dir.display()))?;
+        if let Err(e) = r.finish() {
+            tracing::error!("recording in {} incomplete: {e}", dir.display());
+        }
     }
-    if let Some(c) = capture {
-        c.finish().context("device captures incomplete")?;
+    if let Some(c) = capture
+        && let Err(e) = c.finish()
+    {
+        tracing::error!("device captures incomplete: {e}");
     }
     if let Some(Ok(d)) = devices.map(Arc::try_unwrap) {
         d.stop();

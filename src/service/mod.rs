@@ -10,6 +10,8 @@
 //!   rewinding; keeps the stream going on a timer while the AHRS is silent.
 //! - [`publisher`]: the UDP socket: subscriptions and pose telegrams.
 //! - [`recorder`]: a thread that writes what was fused as A.csv / T.csv.
+//! - [`recording`]: what both share: a new session directory per start,
+//!   files created with no-follow and exclusive flags, write errors retried.
 //! - [`capture`]: a thread that writes the devices' bytes as captures
 //!   (`[record] raw`).
 //! - [`status`]: shared counters and the once-a-second status line.
@@ -37,6 +39,7 @@ pub mod publisher;
 pub mod ratelimit;
 pub mod reactor;
 pub mod recorder;
+pub mod recording;
 pub mod source;
 pub mod status;
 pub mod tracker_tcp;

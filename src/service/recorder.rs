@@ -4,10 +4,11 @@
 //!
 //! File writes can block (a slow disk, a full SD card), so they happen on
 //! a thread of their own; the fusion task hands rows over a bounded
-//! channel with `try_send` and counts what does not fit. The files are
-//! flushed once a second and on shutdown.
+//! channel with `try_send` and counts what does not fit. The thread makes
+//! the session directory and the files (`recording`: a new directory per
+//! start, files never followed through a symlink nor truncated, write
+//! errors retried), flushes once a second and on shutdown.
 
-use std::fs::File;
 use std::io::{self, Write as _};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -17,7 +18,8 @@ use std::time::{Duration, Instant};
 
 use crate::core::engine::{AhrsSample, TrackerReport};
 use crate::files::{AhrsWriter, TrackerWriter};
-use crate::service::status::{Metrics, Status};
+use crate::service::recording::{REOPEN_INTERVAL, RecordingFile, Session, WriterHealth};
+use crate::service::status::{Metrics, RECORD_FUSED, Status};
 
 /// Rows the channel holds: 10 s at 400 Hz.
 pub const RECORD_CHANNEL: usize = 4096;
@@ -38,29 +40,29 @@ pub struct Recorder {
 }
 
 impl Recorder {
-    /// Creates `dir` and the two files (a `#` provenance line, then the
-    /// header) and starts the writer thread.
-    pub fn start(dir: &Path, provenance: &str, status: Arc<Status>) -> io::Result<Self> {
-        std::fs::create_dir_all(dir)?;
-        let open = |name: &str| -> io::Result<File> {
-            let mut f = File::create(dir.join(name))?;
-            writeln!(f, "# {provenance}")?;
-            Ok(f)
-        };
-        let ahrs = AhrsWriter::new(open("A.csv")?)?;
-        let tracker = TrackerWriter::new(open("T.csv")?)?;
+    /// Starts the writer thread, which makes the session directory under
+    /// `session`'s base and the two files (a `#` provenance line, then the
+    /// header). Touches no disk itself: a directory that cannot be made is
+    /// the thread's warning, never an error here.
+    pub fn start(session: Arc<Session>, provenance: &str, status: Arc<Status>) -> io::Result<Self> {
         let (tx, rx) = sync_channel(RECORD_CHANNEL);
-        let thread = std::thread::Builder::new()
-            .name("trackfuse-record".into())
-            .spawn(move || write_rows(rx, ahrs, tracker))?;
+        let dir = session.base().to_path_buf();
+        let provenance = provenance.to_string();
+        let thread = {
+            let status = status.clone();
+            std::thread::Builder::new()
+                .name("trackfuse-record".into())
+                .spawn(move || write_rows(rx, &session, &provenance, &status))?
+        };
         Ok(Self {
             tx: Some(tx),
             thread: Some(thread),
             status,
-            dir: dir.to_path_buf(),
+            dir,
         })
     }
 
+    /// `[record] dir` (the session directories are under it).
     pub fn dir(&self) -> &Path {
         &self.dir
     }
@@ -110,26 +112,117 @@ impl Drop for Recorder {
     }
 }
 
+/// The open files of a session.
+struct Files {
+    dir: PathBuf,
+    a: RecordingFile,
+    t: RecordingFile,
+    ahrs: AhrsWriter<RecordingFile>,
+    tracker: TrackerWriter<RecordingFile>,
+}
+
+impl Files {
+    fn open(session: &Session, provenance: &str) -> io::Result<Self> {
+        let dir = session.dir()?;
+        let file = |name: &str| -> io::Result<RecordingFile> {
+            let mut f = RecordingFile::create(&dir, name)?;
+            writeln!(f, "# {provenance}")?;
+            Ok(f)
+        };
+        let (a, t) = (file("A.csv")?, file("T.csv")?);
+        Ok(Self {
+            ahrs: AhrsWriter::new(a.clone())?,
+            tracker: TrackerWriter::new(t.clone())?,
+            a,
+            t,
+            dir,
+        })
+    }
+
+    /// Puts both files' rows on disk; the first failure is returned with
+    /// its file (the other is still tried).
+    fn flush(&mut self) -> Result<(), (PathBuf, io::Error)> {
+        let a = self.ahrs.flush().map_err(|e| (self.a.path(), e));
+        let t = self.tracker.flush().map_err(|e| (self.t.path(), e));
+        a.and(t)
+    }
+
+    fn rows_pending(&self) -> u64 {
+        self.a.rows_pending() + self.t.rows_pending()
+    }
+}
+
 fn write_rows(
     rx: Receiver<Row>,
-    mut ahrs: AhrsWriter<File>,
-    mut tracker: TrackerWriter<File>,
+    session: &Session,
+    provenance: &str,
+    status: &Status,
 ) -> io::Result<()> {
+    let mut health = WriterHealth::new("recording", &status.metrics.record[RECORD_FUSED]);
+    let mut files: Option<Files> = None;
+    let mut next_open = Instant::now();
     let mut last_flush = Instant::now();
     loop {
-        match rx.recv_timeout(Duration::from_millis(500)) {
-            Ok(Row::Ahrs(s)) => ahrs.write(&s)?,
-            Ok(Row::Tracker(r)) => tracker.write(&r)?,
-            Err(RecvTimeoutError::Timeout) => {}
+        if files.is_none() && Instant::now() >= next_open {
+            match Files::open(session, provenance) {
+                Ok(f) => {
+                    health.opened(&f.dir);
+                    files = Some(f);
+                }
+                Err(e) => {
+                    health.open_failed(session.base(), &e);
+                    next_open = Instant::now() + REOPEN_INTERVAL;
+                }
+            }
+        }
+        let row = match rx.recv_timeout(Duration::from_millis(500)) {
+            Ok(row) => Some(row),
+            Err(RecvTimeoutError::Timeout) => None,
             Err(RecvTimeoutError::Disconnected) => break,
+        };
+        if let Some(row) = row {
+            match &mut files {
+                Some(f) => {
+                    let (file, written) = match row {
+                        Row::Ahrs(s) => (&f.a, f.a.has_room().then(|| f.ahrs.write(&s))),
+                        Row::Tracker(r) => (&f.t, f.t.has_room().then(|| f.tracker.write(&r))),
+                    };
+                    match written {
+                        Some(Ok(())) => file.note_row(),
+                        // Formatting into memory does not fail; a full
+                        // buffer drops the row.
+                        _ => health.lost(1),
+                    }
+                }
+                None => health.lost(1),
+            }
         }
         if last_flush.elapsed() >= Duration::from_secs(1) {
-            ahrs.flush()?;
-            tracker.flush()?;
+            if let Some(f) = &mut files {
+                match f.flush() {
+                    Ok(()) => health.flushed(),
+                    Err((path, e)) => health.write_failed(&path, &e),
+                }
+            }
             last_flush = Instant::now();
         }
     }
-    ahrs.finish()?.sync_all()?;
-    tracker.finish()?.sync_all()?;
-    Ok(())
+    let Some(mut f) = files else { return Ok(()) };
+    match f.flush() {
+        Ok(()) => {
+            f.a.sync()?;
+            f.t.sync()
+        }
+        Err((path, e)) => {
+            health.lost(f.rows_pending());
+            Err(io::Error::new(
+                e.kind(),
+                format!(
+                    "{}: {e}; {} rows not written",
+                    path.display(),
+                    f.rows_pending()
+                ),
+            ))
+        }
+    }
 }

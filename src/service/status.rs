@@ -41,6 +41,10 @@ pub struct Metrics {
     pub estimate_drops: AtomicU64,
     /// Rows the recorder could not take.
     pub record_drops: AtomicU64,
+    /// The recorder of `[record] dir` (A.csv, T.csv) and that of
+    /// `[record] raw` (the captures), as [`RECORD_FUSED`] and
+    /// [`RECORD_RAW`].
+    pub record: [RecordMetrics; 2],
     /// The MQTT publisher's counters, once it runs (`[mqtt]`).
     pub mqtt: std::sync::OnceLock<std::sync::Arc<crate::service::mqtt::MqttMetrics>>,
     pub telegrams_sent: AtomicU64,
@@ -77,6 +81,25 @@ impl Metrics {
     pub fn get(counter: &AtomicU64) -> u64 {
         counter.load(Relaxed)
     }
+}
+
+/// Index of the A.csv / T.csv recorder in [`Metrics::record`].
+pub const RECORD_FUSED: usize = 0;
+/// Index of the capture recorder (`[record] raw`) in [`Metrics::record`].
+pub const RECORD_RAW: usize = 1;
+
+/// What a recorder's writer thread counts.
+#[derive(Debug, Default)]
+pub struct RecordMetrics {
+    /// The recorder runs (its section asks for it).
+    pub enabled: AtomicBool,
+    /// Its files are open and the last write went through.
+    pub ok: AtomicBool,
+    /// Writes (or creations of the directory and files) that failed.
+    pub write_errors: AtomicU64,
+    /// Rows (records, for the captures) lost to those failures: not
+    /// written, and no longer held for a retry.
+    pub rows_lost: AtomicU64,
 }
 
 /// The newest estimate and what the engine has counted.

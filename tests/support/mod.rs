@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 pub mod daemon;
+
 pub mod mosquitto;
 pub mod vectors;
 
@@ -135,6 +136,19 @@ pub fn rms(v: impl Iterator<Item = f64>) -> f64 {
         n += 1;
     }
     (s / n as f64).sqrt()
+}
+
+/// The one session directory a daemon recorded into under `[record] dir`
+/// = `base` (each start makes a new one, docs/daemon.md "Recording").
+pub fn recording_session(base: &Path) -> PathBuf {
+    let dirs: Vec<PathBuf> = std::fs::read_dir(base)
+        .unwrap_or_else(|e| panic!("{}: {e}", base.display()))
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    assert_eq!(dirs.len(), 1, "one session in {}: {dirs:?}", base.display());
+    dirs.into_iter().next().unwrap()
 }
 
 /// Runs the real `trackfuse` binary with `args`.
