@@ -403,18 +403,37 @@ fn metrics_follow_the_stream_and_survive_bad_clients() {
     oversized.resize(20_000, b'a');
     let (code, _, body) = exchange(unix(&socket), &oversized);
     assert_eq!(code, 431, "{body}");
-    // Connections that send nothing hold the 8 slots until their 2 s read
-    // timeout; one more is turned away at once.
-    let idle: Vec<UnixStream> = (0..8).map(|_| unix(&socket)).collect();
+    // Connections that send nothing cannot keep scrapes out: with 8 of
+    // them held at all times (a new one before each scrape), every scrape
+    // is answered; a connection beyond 8 closes the oldest.
+    let mut idle: Vec<UnixStream> = (0..8).map(|_| unix(&socket)).collect();
     std::thread::sleep(Duration::from_millis(100));
-    let (code, _, _) = exchange(unix(&socket), b"");
-    assert_eq!(code, 503);
-    for s in idle {
+    let mut codes = Vec::new();
+    for _ in 0..20 {
+        idle.push(unix(&socket));
+        std::thread::sleep(Duration::from_millis(20));
+        codes.push(exchange(unix(&socket), GET).0);
+    }
+    println!("20 scrapes past 8 idle connections: {codes:?}");
+    assert!(codes.iter().all(|&c| c == 200), "{codes:?}");
+    // The idle ones still open get their 408 at the 2 s read timeout;
+    // those that made room were closed unanswered.
+    let (mut timed_out, mut closed) = (0, 0);
+    for mut s in idle {
         let t = Instant::now();
-        let (code, _, _) = exchange(s, b"");
-        assert_eq!(code, 408);
+        let mut response = Vec::new();
+        let _ = std::io::Read::read_to_end(&mut s, &mut response);
+        if response.is_empty() {
+            closed += 1;
+        } else {
+            assert!(response.starts_with(b"HTTP/1.1 408 "), "{response:?}");
+            timed_out += 1;
+        }
         assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
     }
+    println!("idle connections: {timed_out} answered 408, {closed} closed to make room");
+    assert!(closed >= 20, "{closed} closed, {timed_out} timed out");
+    assert!(timed_out >= 1, "{closed} closed, {timed_out} timed out");
     println!("bad clients served in {:?}", t0.elapsed());
     let after = scrape(&socket);
     let watched = watcher.join().unwrap();

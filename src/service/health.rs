@@ -8,14 +8,15 @@
 //! never touches the fusion task: the per-sample path is not changed by
 //! it. One request per connection (`Connection: close`), `GET` or `HEAD`
 //! of `/metrics` or `/`, a request head of at most [`MAX_REQUEST`] bytes
-//! read within [`READ_TIMEOUT`], at most [`MAX_CONNECTIONS`] at once:
-//! whatever a local client does costs the daemon a bounded amount of work
-//! and memory. A socket that cannot be made is logged and the daemon runs
+//! read within [`READ_TIMEOUT`], at most [`MAX_CONNECTIONS`] at once (a
+//! new connection beyond closes the oldest, so idle clients cannot keep a
+//! scrape out): whatever a local client does costs the daemon a bounded
+//! amount of work and memory. A socket that cannot be made is logged and the daemon runs
 //! on without it: monitoring must never take the positioning down.
 
 use std::fmt::Write as _;
 use std::io;
-use std::os::unix::fs::{FileTypeExt as _, MetadataExt as _, PermissionsExt as _};
+use std::os::unix::fs::{FileTypeExt as _, MetadataExt as _};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::{Arc, Mutex};
@@ -23,7 +24,7 @@ use std::time::Duration;
 
 use tokio::io::{AsyncRead, AsyncReadExt as _, AsyncWrite, AsyncWriteExt as _};
 use tokio::net::{TcpListener, TcpStream, UnixListener, UnixStream};
-use tokio::sync::Semaphore;
+use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
 use crate::config::HealthConfig;
@@ -31,7 +32,7 @@ use crate::core::engine::{Mode, NIS_BUCKET_BOUNDS};
 use crate::core::time::Timestamp;
 use crate::service::clock::HostClock;
 use crate::service::ratelimit::RateLimit;
-use crate::service::status::{Metrics, Status};
+use crate::service::status::{Metrics, RECORD_FUSED, RECORD_RAW, Status};
 
 /// Longest request head (request line and headers) read; a longer one is
 /// answered 431.
@@ -45,7 +46,7 @@ pub const READ_TIMEOUT: Duration = Duration::from_secs(2);
 /// `serve_connection`).
 const MAX_DRAIN: usize = 64 * 1024;
 
-/// Connections served at once; more are answered 503 and closed.
+/// Connections served at once; a new one beyond closes the oldest.
 pub const MAX_CONNECTIONS: usize = 8;
 
 /// The window of the rate gauges (`*_rate_hertz`, the recent NIS mean).
@@ -373,10 +374,14 @@ impl Health {
             "counter",
             "Input or output dropped, refused or skipped, by reason.",
         );
-        let drops: [(&str, u64); 11] = [
+        let lost = |i: usize| Metrics::get(&m.record[i].rows_lost);
+        let drops: [(&str, u64); 14] = [
             ("source_channel_full", Metrics::get(&m.source_drops)),
             ("estimate_channel_full", Metrics::get(&m.estimate_drops)),
             ("recorder_full", Metrics::get(&m.record_drops)),
+            ("recorder_write_failed", lost(RECORD_FUSED)),
+            ("capture_write_failed", lost(RECORD_RAW)),
+            ("log_line", crate::service::logging::dropped_lines()),
             ("send_error", Metrics::get(&m.send_errors)),
             ("ahrs_bad_frame", Metrics::get(&m.ahrs_bad_lines)),
             ("tracker_bad_line", Metrics::get(&m.tracker_bad_lines)),
@@ -388,6 +393,44 @@ impl Health {
         ];
         for (reason, n) in drops {
             x.counter("trackfuse_dropped_total", &[("reason", reason)], n);
+        }
+
+        // The recorders (`[record]`, docs/daemon.md "Recording").
+        let recorders = [("fused", RECORD_FUSED), ("raw", RECORD_RAW)];
+        if recorders
+            .iter()
+            .any(|(_, i)| m.record[*i].enabled.load(Relaxed))
+        {
+            x.family(
+                "trackfuse_record_ok",
+                "gauge",
+                "1 while the recorder's files are open and its last write went through; 0 while it cannot make its directory or write (disk full).",
+            );
+            for (name, i) in recorders {
+                let r = &m.record[i];
+                if r.enabled.load(Relaxed) {
+                    x.sample(
+                        "trackfuse_record_ok",
+                        &[("recorder", name)],
+                        f64::from(u8::from(r.ok.load(Relaxed))),
+                    );
+                }
+            }
+            x.family(
+                "trackfuse_record_write_errors_total",
+                "counter",
+                "Failed writes of a recorder (or attempts to make its directory and files); each is retried.",
+            );
+            for (name, i) in recorders {
+                let r = &m.record[i];
+                if r.enabled.load(Relaxed) {
+                    x.counter(
+                        "trackfuse_record_write_errors_total",
+                        &[("recorder", name)],
+                        Metrics::get(&r.write_errors),
+                    );
+                }
+            }
         }
 
         // The fleet manager's broker (`[mqtt]`, docs/mqtt.md).
@@ -831,13 +874,36 @@ fn bind_unix(path: &Path) -> io::Result<UnixEndpoint> {
     let listener = UnixListener::bind(path)?;
     // The endpoint is read-only: who may connect is decided by the
     // directory's permissions (systemd's RuntimeDirectoryMode).
-    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o666))?;
+    chmod_socket(path, 0o666)?;
     let meta = std::fs::symlink_metadata(path)?;
     Ok(UnixEndpoint {
         listener,
         path: path.to_path_buf(),
         inode: (meta.dev(), meta.ino()),
     })
+}
+
+/// Sets the mode of the socket file at `path` without following a
+/// symlink: whatever replaced the socket between `bind` and here (the
+/// directory may be writable by others), the mode of no other file is
+/// changed. (`fchmod` on the socket's descriptor would not do: it changes
+/// the socket, not the file `bind` made.)
+fn chmod_socket(path: &Path, mode: u32) -> io::Result<()> {
+    use nix::sys::stat::{FchmodatFlags, Mode, fchmodat};
+    let meta = std::fs::symlink_metadata(path)?;
+    if !meta.file_type().is_socket() {
+        return Err(io::Error::new(
+            io::ErrorKind::AlreadyExists,
+            "the path was replaced by something that is not a socket",
+        ));
+    }
+    fchmodat(
+        None,
+        path,
+        Mode::from_bits_truncate(mode),
+        FchmodatFlags::NoFollowSymlink,
+    )
+    .map_err(io::Error::from)
 }
 
 async fn accept_unix(l: &Option<UnixEndpoint>) -> io::Result<UnixStream> {
@@ -855,7 +921,7 @@ async fn accept_tcp(l: &Option<TcpListener>) -> io::Result<TcpStream> {
 }
 
 async fn serve(health: Arc<Health>, unix: Option<UnixEndpoint>, tcp: Option<TcpListener>) {
-    let slots = Arc::new(Semaphore::new(MAX_CONNECTIONS));
+    let mut slots = Slots::default();
     let mut window = tokio::time::interval(RATE_WINDOW);
     window.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     window.tick().await;
@@ -864,11 +930,11 @@ async fn serve(health: Arc<Health>, unix: Option<UnixEndpoint>, tcp: Option<TcpL
         tokio::select! {
             _ = window.tick() => health.roll_window(),
             s = accept_unix(&unix) => match s {
-                Ok(s) => dispatch(&health, &slots, s),
+                Ok(s) => slots.dispatch(&health, s),
                 Err(e) => accept_error(&mut accept_failed, &health, e).await,
             },
             s = accept_tcp(&tcp) => match s {
-                Ok(s) => dispatch(&health, &slots, s),
+                Ok(s) => slots.dispatch(&health, s),
                 Err(e) => accept_error(&mut accept_failed, &health, e).await,
             },
         }
@@ -886,27 +952,53 @@ async fn accept_error(limit: &mut RateLimit, health: &Health, e: io::Error) {
     tokio::time::sleep(Duration::from_millis(100)).await;
 }
 
-fn dispatch<S>(health: &Arc<Health>, slots: &Arc<Semaphore>, stream: S)
-where
-    S: AsyncRead + AsyncWrite + Unpin + Send + 'static,
-{
-    match slots.clone().try_acquire_owned() {
-        Ok(permit) => {
-            let health = health.clone();
-            tokio::spawn(async move {
-                serve_connection(&health, stream).await;
-                drop(permit);
-            });
+/// The connections being served, oldest first, each by its id and the
+/// sender whose drop closes it.
+type Active = std::collections::VecDeque<(u64, oneshot::Sender<()>)>;
+
+#[derive(Default)]
+struct Slots {
+    next_id: u64,
+    active: Arc<Mutex<Active>>,
+}
+
+impl Slots {
+    /// Serves `stream` in a task of its own. With [`MAX_CONNECTIONS`]
+    /// already open, the oldest is closed first: a scrape is over in well
+    /// under a millisecond, so the oldest is a client that connected and
+    /// then sent or read nothing, and however many of those there are,
+    /// they can never keep a scrape out (each holds at most a request
+    /// buffer of [`MAX_REQUEST`] bytes, and at most [`MAX_CONNECTIONS`] are
+    /// held).
+    fn dispatch<S>(&mut self, health: &Arc<Health>, stream: S)
+    where
+        S: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+    {
+        let id = self.next_id;
+        self.next_id += 1;
+        let (close, closed) = oneshot::channel();
+        {
+            let mut active = lock(&self.active);
+            while active.len() >= MAX_CONNECTIONS {
+                // Dropping the sender wakes the task, which drops the
+                // stream unanswered.
+                active.pop_front();
+            }
+            active.push_back((id, close));
         }
-        Err(_) => {
-            // Busy: answered without reading, in the background, bounded.
-            tokio::spawn(async move {
-                let mut stream = stream;
-                let busy = response(503, "Service Unavailable", "too many connections\n", true);
-                let _ = tokio::time::timeout(READ_TIMEOUT, stream.write_all(&busy)).await;
-            });
-        }
+        let (health, active) = (health.clone(), self.active.clone());
+        tokio::spawn(async move {
+            tokio::select! {
+                () = serve_connection(&health, stream) => {}
+                _ = closed => {}
+            }
+            lock(&active).retain(|(i, _)| *i != id);
+        });
     }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// What a request head asks for.
@@ -1236,6 +1328,34 @@ mod tests {
         assert!(parse_exposition("a{k=\"v\" 1").is_err());
         assert!(parse_exposition("a 1x").is_err());
         assert!(parse_exposition("{k=\"v\"} 1").is_err());
+    }
+
+    #[test]
+    fn the_socket_mode_is_never_set_through_a_symlink() {
+        use std::os::unix::fs::PermissionsExt as _;
+        let dir =
+            std::env::temp_dir().join(format!("trackfuse-health-chmod-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let victim = dir.join("victim");
+        std::fs::write(&victim, "secret\n").unwrap();
+        std::fs::set_permissions(&victim, std::fs::Permissions::from_mode(0o600)).unwrap();
+        let link = dir.join("health.sock");
+        std::os::unix::fs::symlink(&victim, &link).unwrap();
+        assert!(chmod_socket(&link, 0o666).is_err());
+        let mode = std::fs::metadata(&victim).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+        // And a real socket gets its mode.
+        std::fs::remove_file(&link).unwrap();
+        let _l = std::os::unix::net::UnixListener::bind(&link).unwrap();
+        chmod_socket(&link, 0o666).unwrap();
+        let mode = std::fs::symlink_metadata(&link)
+            .unwrap()
+            .permissions()
+            .mode()
+            & 0o777;
+        assert_eq!(mode, 0o666);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
