@@ -1669,10 +1669,12 @@ fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> Mq
         }
         Some(p)
     };
+    let errors_before = c.errors.len();
     let password_file = file(c, &raw.password_file, "password_file", true);
     let tls_ca = file(c, &raw.tls_ca, "tls_ca", false);
     let tls_cert = file(c, &raw.tls_cert, "tls_cert", false);
     let tls_key = file(c, &raw.tls_key, "tls_key", true);
+    let files_readable = c.errors.len() == errors_before;
     let username = raw.username.as_ref().map(|s| s.get_ref().clone());
     if let (Some(s), None) = (&raw.password_file, &username) {
         c.push(
@@ -1715,7 +1717,7 @@ fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> Mq
             text.clone()
         }
     };
-    MqttConfig {
+    let config = MqttConfig {
         broker_host,
         broker_port,
         client_id,
@@ -1731,7 +1733,24 @@ fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> Mq
         version,
         rate_hz,
         map_transform,
+    };
+    // The files read and parsed as the daemon will (a CA that is not a
+    // certificate fails here, not in a restart loop), each problem at its
+    // key.
+    if files_readable {
+        for problem in crate::service::mqtt::check_files(&config) {
+            let span = match problem.key {
+                "password_file" => &raw.password_file,
+                "tls_ca" => &raw.tls_ca,
+                "tls_cert" => &raw.tls_cert,
+                _ => &raw.tls_key,
+            }
+            .as_ref()
+            .map_or(table.clone(), |s| s.span());
+            c.push(span, &format!("mqtt.{}", problem.key), problem.message);
+        }
     }
+    config
 }
 
 /// `host`, `host:port`, `[v6]` or `[v6]:port`.

@@ -11,7 +11,8 @@
 //! unreachable, dropped and counted.
 //!
 //! Two tasks: one drives rumqttc's event loop (connects, reconnects with
-//! the daemon's backoff, 100 ms doubling to 2 s with jitter, and publishes
+//! the daemon's backoff, 100 ms doubling to 2 s with jitter, started again
+//! only after a connection stayed up for [`STABLE_AFTER`], and publishes
 //! `connection` ONLINE at every connection acknowledgement); the other
 //! ticks and publishes. `connection` is retained at QoS 1: ONLINE on
 //! connect, OFFLINE on a clean stop ([`MqttHandle::stop`], the SIGTERM
@@ -24,7 +25,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use anyhow::{Context as _, anyhow};
+use anyhow::Context as _;
 use rumqttc::{
     AsyncClient, ConnectReturnCode, ConnectionError, Event, EventLoop, LastWill, MqttOptions,
     Outgoing, Packet, QoS, TlsConfiguration, Transport,
@@ -51,8 +52,15 @@ const REQUEST_CHANNEL: usize = 8;
 const KEEP_ALIVE: Duration = Duration::from_secs(5);
 
 /// A failed connection attempt is logged at once, then at most this often
-/// (with the count of those suppressed).
+/// (with the count of those suppressed); so are losses of a connection
+/// and the reconnections after them.
 const CONNECT_LOG_PERIOD_NS: i64 = 10_000_000_000;
+
+/// A connection counts as working, and the backoff starts again from its
+/// first delay, once it has stayed up this long. Resetting at every
+/// CONNACK would let a broker that accepts and then drops each connection
+/// (a broken ACL, an overloaded bridge) draw a reconnection every 100 ms.
+pub const STABLE_AFTER: Duration = Duration::from_secs(10);
 
 /// What the task counts (read by the daemon's logs and tests).
 #[derive(Debug, Default)]
@@ -120,6 +128,12 @@ pub fn start(
     clock: HostClock,
 ) -> anyhow::Result<MqttHandle> {
     let options = mqtt_options(config)?;
+    if password_in_clear(config) {
+        tracing::warn!(
+            "MQTT: mqtt.password_file is sent to broker {} in clear (no mqtt.tls_ca): anyone on the network path can read it",
+            broker_name(config)
+        );
+    }
     let identity = Identity {
         interface_name: config.interface_name.clone(),
         manufacturer: config.manufacturer.clone(),
@@ -171,6 +185,52 @@ pub fn start(
     })
 }
 
+/// A problem with one of `[mqtt]`'s files: its key (without `mqtt.`) and
+/// what is wrong with it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FileProblem {
+    pub key: &'static str,
+    pub message: String,
+}
+
+impl FileProblem {
+    fn new(key: &'static str, message: String) -> Self {
+        Self { key, message }
+    }
+}
+
+impl std::fmt::Display for FileProblem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "mqtt.{}: {}", self.key, self.message)
+    }
+}
+
+impl std::error::Error for FileProblem {}
+
+/// Reads the password file and loads the TLS files exactly as [`start`]
+/// does, and says what would fail: `check-config` (through the config's
+/// validation) refuses a config whose CA, certificate or key does not
+/// parse, instead of a daemon that starts and fails.
+pub fn check_files(c: &MqttConfig) -> Vec<FileProblem> {
+    let mut problems = Vec::new();
+    if c.username.is_some()
+        && let Some(p) = &c.password_file
+        && let Err(e) = read_password(p)
+    {
+        problems.push(e);
+    }
+    if let Err(e) = tls_config(c) {
+        problems.push(e);
+    }
+    problems
+}
+
+/// Whether the password goes to the broker in clear: a password and no
+/// TLS (`mqtt.tls_ca`).
+pub fn password_in_clear(c: &MqttConfig) -> bool {
+    c.username.is_some() && c.password_file.is_some() && c.tls_ca.is_none()
+}
+
 /// The client options: broker, identity, keep-alive, credentials, TLS.
 /// The last will is set by [`drive`] before every connection attempt.
 fn mqtt_options(c: &MqttConfig) -> anyhow::Result<MqttOptions> {
@@ -193,14 +253,21 @@ fn mqtt_options(c: &MqttConfig) -> anyhow::Result<MqttOptions> {
 }
 
 /// The first line of the password file, without its line end.
-fn read_password(path: &Path) -> anyhow::Result<String> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("mqtt.password_file: cannot read {}", path.display()))?;
+fn read_password(path: &Path) -> Result<String, FileProblem> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        FileProblem::new(
+            "password_file",
+            format!("cannot read {}: {e}", path.display()),
+        )
+    })?;
     let line = text.lines().next().unwrap_or("");
     if line.is_empty() {
-        return Err(anyhow!(
-            "mqtt.password_file: {} is empty; expected the password on its first line",
-            path.display()
+        return Err(FileProblem::new(
+            "password_file",
+            format!(
+                "{} is empty; expected the password on its first line",
+                path.display()
+            ),
         ));
     }
     Ok(line.to_string())
@@ -208,32 +275,36 @@ fn read_password(path: &Path) -> anyhow::Result<String> {
 
 /// rustls with the ring provider, the CA of `tls_ca` as the only root,
 /// and the client certificate when given; `None` without `tls_ca`.
-fn tls_config(c: &MqttConfig) -> anyhow::Result<Option<rustls::ClientConfig>> {
+fn tls_config(c: &MqttConfig) -> Result<Option<rustls::ClientConfig>, FileProblem> {
     let Some(ca) = &c.tls_ca else {
         return Ok(None);
     };
-    let certs = |key: &str, path: &Path| -> anyhow::Result<Vec<CertificateDer<'static>>> {
-        let list = CertificateDer::pem_file_iter(path)
-            .and_then(|i| i.collect::<Result<Vec<_>, _>>())
-            .map_err(|e| {
-                anyhow!(
-                    "{key}: cannot read certificates from {}: {e}",
-                    path.display()
-                )
-            })?;
-        if list.is_empty() {
-            return Err(anyhow!(
-                "{key}: {} holds no PEM certificate",
-                path.display()
-            ));
-        }
-        Ok(list)
-    };
+    let certs =
+        |key: &'static str, path: &Path| -> Result<Vec<CertificateDer<'static>>, FileProblem> {
+            let list = CertificateDer::pem_file_iter(path)
+                .and_then(|i| i.collect::<Result<Vec<_>, _>>())
+                .map_err(|e| {
+                    FileProblem::new(
+                        key,
+                        format!("cannot read certificates from {}: {e}", path.display()),
+                    )
+                })?;
+            if list.is_empty() {
+                return Err(FileProblem::new(
+                    key,
+                    format!("{} holds no PEM certificate", path.display()),
+                ));
+            }
+            Ok(list)
+        };
     let mut roots = rustls::RootCertStore::empty();
-    for cert in certs("mqtt.tls_ca", ca)? {
-        roots
-            .add(cert)
-            .map_err(|e| anyhow!("mqtt.tls_ca: {}: {e}", ca.display()))?;
+    for cert in certs("tls_ca", ca)? {
+        roots.add(cert).map_err(|e| {
+            FileProblem::new(
+                "tls_ca",
+                format!("{}: not a usable CA certificate: {e}", ca.display()),
+            )
+        })?;
     }
     // rustls 0.23.48 deprecates ring for lacking post-quantum key
     // exchange; its other provider, aws-lc, needs cmake to build, which a
@@ -243,22 +314,25 @@ fn tls_config(c: &MqttConfig) -> anyhow::Result<Option<rustls::ClientConfig>> {
     let provider = rustls::crypto::ring::default_provider();
     let builder = rustls::ClientConfig::builder_with_provider(Arc::new(provider))
         .with_safe_default_protocol_versions()
-        .context("TLS for [mqtt]")?
+        .map_err(|e| FileProblem::new("tls_ca", format!("TLS for [mqtt]: {e}")))?
         .with_root_certificates(roots);
     let config = match (&c.tls_cert, &c.tls_key) {
         (Some(cert), Some(key)) => {
-            let chain = certs("mqtt.tls_cert", cert)?;
+            let chain = certs("tls_cert", cert)?;
             let key_der = PrivateKeyDer::from_pem_file(key).map_err(|e| {
-                anyhow!(
-                    "mqtt.tls_key: cannot read a private key from {}: {e}",
-                    key.display()
+                FileProblem::new(
+                    "tls_key",
+                    format!("cannot read a private key from {}: {e}", key.display()),
                 )
             })?;
             builder.with_client_auth_cert(chain, key_der).map_err(|e| {
-                anyhow!(
-                    "mqtt.tls_cert / mqtt.tls_key: {} and {} do not make a client certificate: {e}",
-                    cert.display(),
-                    key.display()
+                FileProblem::new(
+                    "tls_key",
+                    format!(
+                        "{} and {} (mqtt.tls_cert) do not make a client certificate: {e}",
+                        key.display(),
+                        cert.display()
+                    ),
                 )
             })?
         }
@@ -310,6 +384,8 @@ async fn drive(
 ) {
     let mut backoff = Backoff::new(clock.now().0 as u64 ^ u64::from(std::process::id()));
     let mut log = RateLimit::new(CONNECT_LOG_PERIOD_NS);
+    let mut flapping = RateLimit::new(CONNECT_LOG_PERIOD_NS);
+    let mut connected_at: Option<Timestamp> = None;
     let mut down_since: Option<(Timestamp, u64)> = None;
     let mut ever_connected = false;
     eventloop
@@ -319,7 +395,7 @@ async fn drive(
     loop {
         match eventloop.poll().await {
             Ok(Event::Incoming(Packet::ConnAck(_))) => {
-                backoff.reset();
+                connected_at = Some(clock.now());
                 metrics.connects.fetch_add(1, Relaxed);
                 let mut viz = shared.viz();
                 let topic = viz.identity().topic("connection");
@@ -335,11 +411,16 @@ async fn drive(
                 metrics.connected.store(true, Relaxed);
                 let again = std::mem::replace(&mut ever_connected, true);
                 match down_since.take().filter(|_| again) {
-                    Some((at, dropped_before)) => tracing::info!(
-                        "MQTT broker {broker} connected again after {:.1} s; {} visualization messages dropped meanwhile",
-                        clock.now().secs_since(at),
-                        metrics.dropped.load(Relaxed).saturating_sub(dropped_before)
-                    ),
+                    Some((at, dropped_before)) => {
+                        if let Some(n) = flapping.check(clock.now()) {
+                            tracing::info!(
+                                "MQTT broker {broker} connected again after {:.1} s; {} visualization messages dropped meanwhile{}",
+                                clock.now().secs_since(at),
+                                metrics.dropped.load(Relaxed).saturating_sub(dropped_before),
+                                suppressed(n)
+                            );
+                        }
+                    }
                     None => tracing::info!(
                         "MQTT broker {broker} connected: VDA 5050 on {prefix}{{visualization,connection}}"
                     ),
@@ -362,11 +443,21 @@ async fn drive(
                 if down_since.is_none() {
                     down_since = Some((now, metrics.dropped.load(Relaxed)));
                 }
+                // Only a connection that stayed up earns a fresh backoff.
+                if connected_at
+                    .take()
+                    .is_some_and(|at| now.0 - at.0 >= STABLE_AFTER.as_nanos() as i64)
+                {
+                    backoff.reset();
+                }
                 if was_connected {
-                    tracing::warn!(
-                        "MQTT broker {broker} lost: {}; reconnecting, visualization messages dropped until then",
-                        describe(&e, username.as_deref())
-                    );
+                    if let Some(n) = flapping.check(now) {
+                        tracing::warn!(
+                            "MQTT broker {broker} lost: {}; reconnecting, visualization messages dropped until then{}",
+                            describe(&e, username.as_deref()),
+                            suppressed(n)
+                        );
+                    }
                 } else if let Some(n) = log.check(now) {
                     tracing::warn!(
                         "MQTT: cannot connect to broker {broker}: {}; retrying{}",
