@@ -196,3 +196,25 @@ fn security_exposure_is_at_most_1_5() {
         .expect("an exposure for the bare unit");
     assert!(worse > exposure + 3.0, "bare unit {worse} vs {exposure}");
 }
+
+#[test]
+fn a_crash_loop_never_leaves_the_service_failed_and_resources_are_capped() {
+    let unit = unit_text();
+    let one = |key: &str| -> &str {
+        let v = values(&unit, key);
+        assert_eq!(v.len(), 1, "{key}: {v:?}");
+        v[0]
+    };
+    let secs = |v: &str| -> f64 { v.trim_end_matches('s').parse().unwrap() };
+    let interval = secs(one("StartLimitIntervalSec"));
+    let burst: f64 = one("StartLimitBurst").parse().unwrap();
+    let restart = secs(one("RestartSec"));
+    assert_eq!(one("Restart"), "always");
+    // At most one start per RestartSec: fewer starts in any interval than
+    // the burst that would mark the unit failed.
+    let most_starts = (interval / restart).ceil() + 1.0;
+    println!("at most {most_starts} starts in {interval} s, burst {burst}");
+    assert!(most_starts < burst, "{most_starts} starts vs burst {burst}");
+    assert!(one("MemoryMax").ends_with('M'));
+    assert!(one("TasksMax").parse::<u32>().unwrap() >= 16);
+}
