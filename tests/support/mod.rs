@@ -4,7 +4,7 @@
 #![allow(dead_code)]
 
 pub mod daemon;
-
+pub mod freeze;
 pub mod mosquitto;
 pub mod vectors;
 

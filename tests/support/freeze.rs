@@ -1,0 +1,57 @@
+//! Stopping one thread of the daemon, the way a writer stuck in `write(2)`
+//! on a dead disk is stopped: `PTRACE_SEIZE` and `PTRACE_INTERRUPT` on that
+//! thread alone (the others run on), `PTRACE_DETACH` to let it go. The test
+//! process is the daemon's parent, which ptrace allows without privilege.
+
+use nix::sys::ptrace;
+use nix::sys::wait::{WaitPidFlag, waitpid};
+use nix::unistd::Pid;
+
+/// Threads held stopped until dropped.
+pub struct Frozen {
+    tids: Vec<Pid>,
+}
+
+/// The ids of `pid`'s threads named `name` (as the kernel keeps it: at
+/// most 15 bytes).
+pub fn threads_named(pid: u32, name: &str) -> Vec<i32> {
+    let comm = &name[..name.len().min(15)];
+    std::fs::read_dir(format!("/proc/{pid}/task"))
+        .map(|dir| {
+            dir.flatten()
+                .filter(|t| {
+                    std::fs::read_to_string(t.path().join("comm"))
+                        .is_ok_and(|c| c.trim_end() == comm)
+                })
+                .filter_map(|t| t.file_name().to_str()?.parse().ok())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Stops the threads of `pid` with these names; panics when one is not
+/// there or cannot be stopped.
+pub fn freeze(pid: u32, names: &[&str]) -> Frozen {
+    let mut frozen = Frozen { tids: Vec::new() };
+    for name in names {
+        let tids = threads_named(pid, name);
+        assert!(!tids.is_empty(), "no thread {name:?} in process {pid}");
+        for tid in tids {
+            let tid = Pid::from_raw(tid);
+            ptrace::seize(tid, ptrace::Options::empty()).expect("PTRACE_SEIZE");
+            frozen.tids.push(tid);
+            ptrace::interrupt(tid).expect("PTRACE_INTERRUPT");
+            // The stop is reported like a child's: wait for it.
+            waitpid(tid, Some(WaitPidFlag::__WALL)).expect("the thread stops");
+        }
+    }
+    frozen
+}
+
+impl Drop for Frozen {
+    fn drop(&mut self) {
+        for tid in &self.tids {
+            let _ = ptrace::detach(*tid, None);
+        }
+    }
+}
