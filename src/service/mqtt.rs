@@ -384,7 +384,11 @@ async fn drive(
 ) {
     let mut backoff = Backoff::new(clock.now().0 as u64 ^ u64::from(std::process::id()));
     let mut log = RateLimit::new(CONNECT_LOG_PERIOD_NS);
-    let mut flapping = RateLimit::new(CONNECT_LOG_PERIOD_NS);
+    // Losses and reconnections each at most once per period: a broker
+    // that accepts and drops every connection would otherwise log two
+    // lines a connection.
+    let mut lost_log = RateLimit::new(CONNECT_LOG_PERIOD_NS);
+    let mut reconnect_log = RateLimit::new(CONNECT_LOG_PERIOD_NS);
     let mut connected_at: Option<Timestamp> = None;
     let mut down_since: Option<(Timestamp, u64)> = None;
     let mut ever_connected = false;
@@ -412,7 +416,7 @@ async fn drive(
                 let again = std::mem::replace(&mut ever_connected, true);
                 match down_since.take().filter(|_| again) {
                     Some((at, dropped_before)) => {
-                        if let Some(n) = flapping.check(clock.now()) {
+                        if let Some(n) = reconnect_log.check(clock.now()) {
                             tracing::info!(
                                 "MQTT broker {broker} connected again after {:.1} s; {} visualization messages dropped meanwhile{}",
                                 clock.now().secs_since(at),
@@ -451,7 +455,7 @@ async fn drive(
                     backoff.reset();
                 }
                 if was_connected {
-                    if let Some(n) = flapping.check(now) {
+                    if let Some(n) = lost_log.check(now) {
                         tracing::warn!(
                             "MQTT broker {broker} lost: {}; reconnecting, visualization messages dropped until then{}",
                             describe(&e, username.as_deref()),
