@@ -1,8 +1,9 @@
 //! A blocking subscriber of the UDP pose stream (INTERFACES.md sections 4
 //! and 4a, `docs/udp-output.md`): the client side of the `TFS1` / `TFC1`
-//! handshake, lease renewal, and decoding of the `TFP1` telegrams. It is
-//! what `trackfuse listen` runs on, and what the integration tests use to
-//! talk to a daemon.
+//! handshake, lease renewal, and decoding of the `TFP1` telegrams; with a
+//! key ([`Subscriber::with_auth_key`]), the same over the authenticated
+//! `TFSA` / `TFCA` / `TFPA`. It is what `trackfuse listen` runs on, and
+//! what the integration tests use to talk to a daemon.
 //!
 //! One [`Subscriber`] owns one UDP socket; telegrams come to that socket's
 //! address, so the requests go out from it too. Everything is blocking
@@ -21,18 +22,29 @@
 //! # Ok::<(), trackfuse::client::ClientError>(())
 //! ```
 //!
-//! Datagrams are accepted from any source address, not only the daemon's:
-//! a daemon bound to a wildcard address on a multi-homed host may answer
-//! from another of its addresses, or send telegrams from another socket.
-//! The source of each telegram is reported ([`Received::from`]).
+//! What is accepted (docs/udp-output.md, "What a client accepts"):
+//!
+//! - only datagrams from the daemon's address (the one given to
+//!   [`Subscriber::connect`], which its cookie replies must come from);
+//!   anything from another address is counted as foreign and dropped,
+//!   before it is even decoded;
+//! - only a pose telegram whose time is later than that of the last one
+//!   accepted (the daemon's times increase strictly, per destination), so
+//!   a replayed or duplicated telegram is dropped;
+//! - with a key, only authenticated datagrams whose MAC is right and
+//!   which carry this subscriber's session (drawn at random when it is
+//!   made), and only a cookie reply that answers a request sent and not
+//!   answered yet: a forged or replayed one neither changes the cookie nor
+//!   makes the subscriber send anything.
 
 use std::io;
-use std::net::{Ipv4Addr, Ipv6Addr, SocketAddr, UdpSocket};
+use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, UdpSocket};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use crate::protocol::auth::AuthKey;
 use crate::protocol::telegram::{
-    COOKIE_MAGIC, Cookie, CookieReply, DATAGRAM_LEN, Datagram, DecodeError, MalformedCounters, Op,
-    PoseTelegram, SubscriptionRequest,
+    AUTH_COOKIE_MAGIC, AUTH_DATAGRAM_LEN, COOKIE_MAGIC, Cookie, CookieReply, DATAGRAM_LEN,
+    Datagram, DecodeError, MalformedCounters, Op, PoseTelegram, RequestId, SubscriptionRequest,
 };
 
 /// The renewal cadence unless set otherwise: well inside the default
@@ -52,7 +64,8 @@ const RECV_BUF_LEN: usize = 2048;
 pub enum ClientError {
     /// Nothing valid came back in time: no `TFC1`, no telegram. The address
     /// is wrong, the daemon is not running, this source is outside its
-    /// `output.allow`, or the requests were lost.
+    /// `output.allow`, one side has a key and the other not (or another
+    /// key), or the requests were lost.
     #[error("no answer from {daemon} within {} s", .timeout.as_secs_f64())]
     NoAnswer {
         daemon: SocketAddr,
@@ -60,9 +73,10 @@ pub enum ClientError {
     },
     /// The daemon sent a cookie, but no telegram followed the subscribe
     /// that echoed it: most likely its subscriber table is full
-    /// (`output.max_subscribers`).
+    /// (`output.max_subscribers`), or this host holds
+    /// `output.max_per_host` leases already.
     #[error(
-        "{daemon} sent a cookie but no telegram within {} s (is its subscriber table full?)",
+        "{daemon} sent a cookie but no telegram within {} s (is its subscriber table full, or does this host hold output.max_per_host subscriptions?)",
         .timeout.as_secs_f64()
     )]
     NoTelegram {
@@ -78,9 +92,9 @@ pub enum ClientError {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Received {
     /// The decoded telegram (length, magic, CRC, mode, flags and reserved
-    /// fields checked).
+    /// fields checked; with a key also MAC and session).
     pub telegram: PoseTelegram,
-    /// Where it came from.
+    /// Where it came from (always the daemon's address).
     pub from: SocketAddr,
     /// When `recv_from` returned it, on the monotonic clock.
     pub received_at: Instant,
@@ -90,21 +104,32 @@ pub struct Received {
 }
 
 /// What a [`Subscriber`] has seen. Every received datagram counts in
-/// exactly one of `telegrams`, `cookies_received`, `crc_errors` and
-/// `other_malformed`; `malformed` splits the last two by kind.
+/// exactly one of `telegrams`, `cookies_received`, `crc_errors`,
+/// `forged`, `replayed`, `foreign` and `other_malformed`; `malformed`
+/// splits `crc_errors`, `forged` and `other_malformed` by kind.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct ClientCounters {
-    /// Valid `TFP1` telegrams.
+    /// Valid pose telegrams.
     pub telegrams: u64,
-    /// Valid `TFC1` cookie replies.
+    /// Valid cookie replies.
     pub cookies_received: u64,
-    /// Datagrams with a `TFP1` or `TFC1` magic and a wrong CRC.
+    /// Datagrams with a pose or cookie magic and a wrong CRC.
     pub crc_errors: u64,
+    /// With a key: datagrams whose CRC was right but whose MAC was not
+    /// (forged, altered, or made with another key).
+    pub forged: u64,
+    /// Authentic or well-formed datagrams that are not fresh: a telegram
+    /// not later than the last one accepted, and with a key a telegram of
+    /// another session or a cookie reply to no outstanding request.
+    pub replayed: u64,
+    /// Datagrams from any address but the daemon's.
+    pub foreign: u64,
     /// Every other refused datagram (wrong length, unknown magic, bad
-    /// mode, flags, reserved or padding bytes).
+    /// mode, flags, reserved or padding bytes, an unauthenticated datagram
+    /// while a key is set and the reverse).
     pub other_malformed: u64,
-    /// The refused datagrams by [`DecodeError`] kind (`bad_crc` equals
-    /// `crc_errors`).
+    /// The malformed datagrams by [`DecodeError`] kind (`bad_crc` equals
+    /// `crc_errors`, `bad_mac` equals `forged`).
     pub malformed: MalformedCounters,
     /// `TFS1` requests sent (subscribe, renewal, unsubscribe).
     pub requests_sent: u64,
@@ -114,11 +139,53 @@ pub struct ClientCounters {
     pub send_errors: u64,
 }
 
-/// The last refused datagram, for a listener that wants to say why.
+/// The last malformed datagram, for a listener that wants to say why.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Malformed {
     pub error: DecodeError,
     pub from: SocketAddr,
+}
+
+/// Why a datagram was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Refusal {
+    /// Not a valid message (including a wrong CRC or MAC).
+    #[error("{0}")]
+    Malformed(DecodeError),
+    /// Not from the daemon's address.
+    #[error("not from the daemon's address {daemon}")]
+    Foreign { daemon: SocketAddr },
+    /// A telegram whose time is not later than the last one accepted.
+    #[error(
+        "a telegram of time {time_unix_ns} ns, not later than the last one accepted ({last_unix_ns} ns): a replay or a duplicate"
+    )]
+    NotNewer {
+        time_unix_ns: u64,
+        last_unix_ns: u64,
+    },
+    /// With a key: an authentic telegram or reply of another session.
+    #[error("an authenticated datagram of another session ({0:016x}): a replay")]
+    OtherSession(u64),
+    /// With a key: an authentic cookie reply to a request that was not
+    /// sent, or was answered already.
+    #[error("a cookie reply to request {0}, which is not outstanding: a replay")]
+    UnaskedReply(u64),
+}
+
+/// The last refused datagram of any kind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Refused {
+    pub refusal: Refusal,
+    pub from: SocketAddr,
+}
+
+/// What [`Subscriber::poll`] decoded, before it is acted on.
+enum Decoded {
+    Pose(PoseTelegram),
+    /// A cookie reply, with the request it answers when authenticated.
+    Cookie(Cookie, Option<RequestId>),
+    /// Authentic, but not for this subscriber.
+    Stale(Refusal),
 }
 
 /// What one datagram turned out to be.
@@ -148,8 +215,22 @@ pub struct Subscriber {
     retry_interval: Duration,
     /// When the last subscribe or renewal went out.
     last_subscribe: Option<Instant>,
+    /// When a changed cookie was last echoed at once from [`Self::recv`]:
+    /// at most one such echo per retry interval, so that a stream of
+    /// spoofed cookie replies cannot make this subscriber send a request
+    /// for each.
+    last_echo: Option<Instant>,
+    /// The time of the last telegram accepted.
+    last_time: Option<u64>,
+    /// With a key: the key, this subscriber's session, the number of the
+    /// last request sent and of the last one a reply was accepted for.
+    auth: Option<AuthKey>,
+    session: u64,
+    requests: u64,
+    answered: u64,
     counters: ClientCounters,
     last_malformed: Option<Malformed>,
+    last_refused: Option<Refused>,
     buf: [u8; RECV_BUF_LEN],
 }
 
@@ -165,6 +246,30 @@ fn realtime_ns() -> u64 {
 /// a wait that has run out becomes the shortest poll instead.
 fn poll_timeout(wait: Duration) -> Duration {
     wait.max(Duration::from_micros(1))
+}
+
+/// An address with an IPv4-mapped IPv6 address as plain IPv4, so that a
+/// dual-stack socket's report of the daemon matches the address given.
+fn canonical(addr: SocketAddr) -> (IpAddr, u16) {
+    let ip = match addr.ip() {
+        IpAddr::V6(v6) => v6.to_ipv4_mapped().map_or(IpAddr::V6(v6), IpAddr::V4),
+        v4 => v4,
+    };
+    (ip, addr.port())
+}
+
+/// A random nonzero session number from the OS generator.
+fn new_session() -> io::Result<u64> {
+    use std::io::Read as _;
+    let mut f = std::fs::File::open("/dev/urandom")?;
+    loop {
+        let mut b = [0u8; 8];
+        f.read_exact(&mut b)?;
+        let s = u64::from_le_bytes(b);
+        if s != 0 {
+            return Ok(s);
+        }
+    }
 }
 
 impl Subscriber {
@@ -186,10 +291,36 @@ impl Subscriber {
             renew_interval: DEFAULT_RENEW_INTERVAL,
             retry_interval: DEFAULT_RETRY_INTERVAL,
             last_subscribe: None,
+            last_echo: None,
+            last_time: None,
+            auth: None,
+            session: new_session()?,
+            requests: 0,
+            answered: 0,
             counters: ClientCounters::default(),
             last_malformed: None,
+            last_refused: None,
             buf: [0; RECV_BUF_LEN],
         })
+    }
+
+    /// The same subscriber speaking the authenticated protocol with `key`
+    /// (the daemon's `output.auth_key_file`): call before
+    /// [`Self::subscribe`].
+    pub fn with_auth_key(mut self, key: AuthKey) -> Self {
+        self.auth = Some(key);
+        self
+    }
+
+    /// Whether a key is set.
+    pub fn is_authenticated(&self) -> bool {
+        self.auth.is_some()
+    }
+
+    /// This subscriber's session (what its authenticated datagrams carry;
+    /// drawn at random by [`Self::connect`]).
+    pub fn session(&self) -> u64 {
+        self.session
     }
 
     /// The daemon's address, as given to [`Self::connect`].
@@ -218,9 +349,15 @@ impl Subscriber {
         &self.counters
     }
 
-    /// The most recent refused datagram, if any.
+    /// The most recent malformed datagram, if any.
     pub fn last_malformed(&self) -> Option<Malformed> {
         self.last_malformed
+    }
+
+    /// The most recent refused datagram of any kind (malformed, foreign,
+    /// replayed), if any.
+    pub fn last_refused(&self) -> Option<Refused> {
+        self.last_refused
     }
 
     pub fn renew_interval(&self) -> Duration {
@@ -321,11 +458,13 @@ impl Subscriber {
     ///
     /// Meanwhile: a `TFC1` updates the cookie and, while subscribed,
     /// re-sends the subscribe at once (an expired cookie or a restarted
-    /// daemon); the lease is renewed every [`Self::renew_interval`];
-    /// refused datagrams are counted ([`Self::counters`],
-    /// [`Self::last_malformed`]) and skipped. Send errors of the renewals
-    /// are counted, not returned (a transient outage should not end a
-    /// stream); an error of the socket's receive is returned.
+    /// daemon; at most once per [`Self::retry_interval`], later ones wait
+    /// for the renewal); the lease is renewed every
+    /// [`Self::renew_interval`]; refused datagrams are counted
+    /// ([`Self::counters`], [`Self::last_refused`]) and skipped. Send
+    /// errors of the renewals are counted, not returned (a transient outage
+    /// should not end a stream); an error of the socket's receive is
+    /// returned.
     pub fn recv(&mut self, timeout: Duration) -> Result<Option<Received>, ClientError> {
         if let Some(rx) = self.pending.take() {
             return Ok(Some(rx));
@@ -348,10 +487,18 @@ impl Subscriber {
             match self.poll(wake - now)? {
                 Some(Incoming::Pose(rx)) => return Ok(Some(rx)),
                 // A new cookie (an expired one, or a restarted daemon):
-                // echo it at once. An unchanged one waits for the renewal
-                // timer, as in `subscribe`.
+                // echo it at once, unless one was echoed within the retry
+                // interval. An unchanged one waits for the renewal timer,
+                // as in `subscribe`.
                 Some(Incoming::Cookie { changed: true }) if self.subscribed => {
-                    self.send_request_tolerant(Op::Subscribe);
+                    let now = Instant::now();
+                    if self
+                        .last_echo
+                        .is_none_or(|t| now.duration_since(t) >= self.retry_interval)
+                    {
+                        self.last_echo = Some(now);
+                        self.send_request_tolerant(Op::Subscribe);
+                    }
                 }
                 _ => {}
             }
@@ -359,13 +506,28 @@ impl Subscriber {
     }
 
     fn send_request(&mut self, op: Op) -> io::Result<()> {
-        let mut out: Datagram = [0; DATAGRAM_LEN];
-        SubscriptionRequest {
+        let request = SubscriptionRequest {
             op,
             cookie: self.cookie,
+        };
+        let number = self.requests + 1;
+        match &self.auth {
+            None => {
+                let mut out: Datagram = [0; DATAGRAM_LEN];
+                request.encode(&mut out);
+                self.socket.send_to(&out, self.daemon)?;
+            }
+            Some(key) => {
+                let mut out = [0u8; AUTH_DATAGRAM_LEN];
+                let id = RequestId {
+                    session: self.session,
+                    number,
+                };
+                request.encode_authenticated(key, id, &mut out);
+                self.socket.send_to(&out, self.daemon)?;
+            }
         }
-        .encode(&mut out);
-        self.socket.send_to(&out, self.daemon)?;
+        self.requests = number;
         self.counters.requests_sent += 1;
         if op == Op::Subscribe {
             self.last_subscribe = Some(Instant::now());
@@ -384,20 +546,39 @@ impl Subscriber {
         }
     }
 
-    fn refuse(&mut self, error: DecodeError, from: SocketAddr) -> Incoming {
-        self.counters.malformed.record(&error);
-        if matches!(error, DecodeError::BadCrc { .. }) {
-            self.counters.crc_errors += 1;
-        } else {
-            self.counters.other_malformed += 1;
+    fn refuse(&mut self, refusal: Refusal, from: SocketAddr) -> Incoming {
+        match refusal {
+            Refusal::Malformed(error) => {
+                self.counters.malformed.record(&error);
+                match error {
+                    DecodeError::BadCrc { .. } => self.counters.crc_errors += 1,
+                    DecodeError::BadMac => self.counters.forged += 1,
+                    _ => self.counters.other_malformed += 1,
+                }
+                self.last_malformed = Some(Malformed { error, from });
+            }
+            Refusal::Foreign { .. } => self.counters.foreign += 1,
+            Refusal::NotNewer { .. } | Refusal::OtherSession(_) | Refusal::UnaskedReply(_) => {
+                self.counters.replayed += 1
+            }
         }
-        self.last_malformed = Some(Malformed { error, from });
+        self.last_refused = Some(Refused { refusal, from });
         Incoming::Refused
     }
 
-    /// Waits up to `wait` for one datagram, decodes and counts it, and
-    /// takes the cookie of a `TFC1` (the caller decides whether to echo
-    /// it). `None` when nothing arrived (or the wait was interrupted).
+    /// Takes a cookie reply's cookie (the caller decides whether to echo
+    /// it).
+    fn take_cookie(&mut self, cookie: Cookie) -> Incoming {
+        self.counters.cookies_received += 1;
+        let changed = !cookie.ct_eq(&self.cookie);
+        self.cookie = cookie;
+        Incoming::Cookie { changed }
+    }
+
+    /// Waits up to `wait` for one datagram, judges, decodes and counts it,
+    /// and takes the cookie of a cookie reply (the caller decides whether
+    /// to echo it). `None` when nothing arrived (or the wait was
+    /// interrupted).
     fn poll(&mut self, wait: Duration) -> io::Result<Option<Incoming>> {
         self.socket.set_read_timeout(Some(poll_timeout(wait)))?;
         let (n, from) = match self.socket.recv_from(&mut self.buf) {
@@ -417,30 +598,71 @@ impl Subscriber {
         };
         let received_at = Instant::now();
         let received_unix_ns = realtime_ns();
+        if canonical(from) != canonical(self.daemon) {
+            let daemon = self.daemon;
+            return Ok(Some(self.refuse(Refusal::Foreign { daemon }, from)));
+        }
         let n = n.min(RECV_BUF_LEN);
         let bytes = &self.buf[..n];
-        if n == DATAGRAM_LEN && bytes[..4] == COOKIE_MAGIC {
-            let reply = match CookieReply::decode(bytes) {
-                Ok(r) => r,
-                Err(e) => return Ok(Some(self.refuse(e, from))),
-            };
-            self.counters.cookies_received += 1;
-            let changed = !reply.cookie.ct_eq(&self.cookie);
-            self.cookie = reply.cookie;
-            return Ok(Some(Incoming::Cookie { changed }));
-        }
-        match PoseTelegram::decode(bytes) {
-            Ok(telegram) => {
-                self.counters.telegrams += 1;
-                Ok(Some(Incoming::Pose(Received {
-                    telegram,
-                    from,
-                    received_at,
-                    received_unix_ns,
-                })))
+        let magic = bytes.get(..4);
+        // Judged under shared borrows of the buffer and the key; acted on
+        // below.
+        let decoded = match &self.auth {
+            None if n == DATAGRAM_LEN && magic == Some(&COOKIE_MAGIC[..]) => {
+                CookieReply::decode(bytes).map(|r| Decoded::Cookie(r.cookie, None))
             }
-            Err(e) => Ok(Some(self.refuse(e, from))),
+            None => PoseTelegram::decode(bytes).map(Decoded::Pose),
+            Some(key)
+                if magic == Some(&AUTH_COOKIE_MAGIC[..]) || magic == Some(&COOKIE_MAGIC[..]) =>
+            {
+                CookieReply::decode_authenticated(bytes, key)
+                    .map(|(r, id)| Decoded::Cookie(r.cookie, Some(id)))
+            }
+            Some(key) => PoseTelegram::decode_authenticated(bytes, key).map(|(t, session)| {
+                if session == self.session {
+                    Decoded::Pose(t)
+                } else {
+                    Decoded::Stale(Refusal::OtherSession(session))
+                }
+            }),
+        };
+        let incoming = match decoded {
+            Err(e) => Err(Refusal::Malformed(e)),
+            Ok(Decoded::Stale(refusal)) => Err(refusal),
+            Ok(Decoded::Pose(t)) => Ok(t),
+            Ok(Decoded::Cookie(cookie, None)) => return Ok(Some(self.take_cookie(cookie))),
+            Ok(Decoded::Cookie(cookie, Some(id))) => {
+                if id.session != self.session {
+                    Err(Refusal::OtherSession(id.session))
+                } else if id.number <= self.answered || id.number > self.requests {
+                    Err(Refusal::UnaskedReply(id.number))
+                } else {
+                    self.answered = id.number;
+                    return Ok(Some(self.take_cookie(cookie)));
+                }
+            }
+        };
+        let telegram = match incoming {
+            Ok(t) => t,
+            Err(refusal) => return Ok(Some(self.refuse(refusal, from))),
+        };
+        if let Some(last) = self.last_time
+            && telegram.time_unix_ns <= last
+        {
+            let refusal = Refusal::NotNewer {
+                time_unix_ns: telegram.time_unix_ns,
+                last_unix_ns: last,
+            };
+            return Ok(Some(self.refuse(refusal, from)));
         }
+        self.last_time = Some(telegram.time_unix_ns);
+        self.counters.telegrams += 1;
+        Ok(Some(Incoming::Pose(Received {
+            telegram,
+            from,
+            received_at,
+            received_unix_ns,
+        })))
     }
 }
 
@@ -451,7 +673,7 @@ mod tests {
     use crate::core::engine::Mode;
     use crate::core::time::Timestamp;
     use crate::protocol::subscriptions::{Event, SubscriptionTable};
-    use crate::protocol::telegram::{Flags, crc32};
+    use crate::protocol::telegram::{AuthDatagram, Flags, crc32};
 
     const STEP: Duration = Duration::from_secs(2);
 
@@ -536,13 +758,13 @@ mod tests {
                     let r = table.on_datagram(now(), from, &b[..n]);
                     events.push(r.event);
                     if let Some(reply) = r.datagram {
-                        d.send_to(&reply, from).unwrap();
+                        d.send_to(reply.as_bytes(), from).unwrap();
                     }
                 }
                 let t = now();
                 let due: Vec<_> = table.due(t, 100.0, Mode::Invalid).collect();
                 for dispatch in due {
-                    let mut tel = PoseTelegram::invalid(Flags::default(), 0, 5, None);
+                    let mut tel = PoseTelegram::invalid(Flags::default(), 0, realtime_ns(), None);
                     dispatch.apply(&mut tel);
                     let mut out = [0; DATAGRAM_LEN];
                     tel.encode(&mut out);
@@ -746,5 +968,306 @@ mod tests {
         };
         let sub = Subscriber::connect(d.local_addr().unwrap(), None).unwrap();
         assert!(sub.local_addr().unwrap().is_ipv6());
+    }
+
+    #[test]
+    fn datagrams_from_another_address_are_dropped_unread() {
+        let (d, daemon) = fake_daemon();
+        let mut sub = Subscriber::connect(daemon, None).unwrap();
+        let me = SocketAddr::from(([127, 0, 0, 1], sub.local_addr().unwrap().port()));
+        let stranger = UdpSocket::bind("127.0.0.1:0").unwrap();
+        // Perfect datagrams, just from the wrong address.
+        for k in 0..20 {
+            stranger.send_to(&pose(100 + k), me).unwrap();
+            stranger
+                .send_to(&cookie_reply([k as u8 + 1; 16]), me)
+                .unwrap();
+        }
+        d.send_to(&pose(1), me).unwrap();
+        let rx = sub.recv(STEP).unwrap().unwrap();
+        assert_eq!((rx.telegram.sequence, rx.from), (1, daemon));
+        assert!(sub.recv(Duration::from_millis(50)).unwrap().is_none());
+        let c = *sub.counters();
+        assert_eq!((c.telegrams, c.foreign, c.cookies_received), (1, 40, 0));
+        assert_eq!(
+            sub.cookie(),
+            Cookie::ZERO,
+            "no cookie taken from a stranger"
+        );
+        assert!(matches!(
+            sub.last_refused(),
+            Some(Refused { refusal: Refusal::Foreign { daemon: a }, from })
+                if a == daemon && from == stranger.local_addr().unwrap()
+        ));
+    }
+
+    #[test]
+    fn a_telegram_not_later_than_the_last_is_dropped() {
+        let (d, daemon) = fake_daemon();
+        let mut sub = Subscriber::connect(daemon, None).unwrap();
+        let me = SocketAddr::from(([127, 0, 0, 1], sub.local_addr().unwrap().port()));
+        // pose(k) carries time 1000 + k.
+        for k in [3, 3, 1, 4, 2, 4, 5] {
+            d.send_to(&pose(k), me).unwrap();
+        }
+        let mut got = Vec::new();
+        while let Some(rx) = sub.recv(Duration::from_millis(100)).unwrap() {
+            got.push(rx.telegram.sequence);
+        }
+        assert_eq!(got, [3, 4, 5]);
+        assert_eq!(sub.counters().replayed, 4);
+        assert!(matches!(
+            sub.last_refused().unwrap().refusal,
+            Refusal::NotNewer {
+                time_unix_ns: 1_004,
+                last_unix_ns: 1_004
+            }
+        ));
+    }
+
+    #[test]
+    fn a_spoofed_cookie_stream_is_echoed_at_most_once_per_retry_interval() {
+        // Without a key nothing tells a cookie reply from the daemon's
+        // address apart from a spoofed one; the echo is rate-limited so a
+        // flood of them costs one request per retry interval.
+        let (d, daemon) = fake_daemon();
+        let mut sub = Subscriber::connect(daemon, None).unwrap();
+        sub.set_renew_interval(Duration::from_secs(30));
+        let server = std::thread::spawn(move || {
+            let from = handshake(&d, [1; 16]);
+            for k in 0..200u8 {
+                d.send_to(&cookie_reply([k.wrapping_add(2); 16]), from)
+                    .unwrap();
+            }
+            d.send_to(&pose(1), from).unwrap();
+            d.set_read_timeout(Some(Duration::from_millis(100)))
+                .unwrap();
+            let mut b = [0u8; 200];
+            let mut echoes = 0;
+            while d.recv_from(&mut b).is_ok() {
+                echoes += 1;
+            }
+            echoes
+        });
+        sub.subscribe(STEP).unwrap();
+        assert_eq!(sub.recv(STEP).unwrap().unwrap().telegram.sequence, 0);
+        assert_eq!(sub.recv(STEP).unwrap().unwrap().telegram.sequence, 1);
+        let echoes = server.join().unwrap();
+        assert_eq!(echoes, 1, "one echo for 200 changed cookies");
+        assert_eq!(sub.counters().cookies_received, 201);
+    }
+
+    fn test_key() -> AuthKey {
+        AuthKey::new(std::array::from_fn(|i| i as u8 + 1))
+    }
+
+    fn auth_request_from(
+        s: &UdpSocket,
+        key: &AuthKey,
+    ) -> (SubscriptionRequest, RequestId, SocketAddr) {
+        let mut b = [0u8; 200];
+        let (n, from) = s.recv_from(&mut b).expect("a request in time");
+        let (r, id) = SubscriptionRequest::decode_authenticated(&b[..n], key).unwrap();
+        (r, id, from)
+    }
+
+    fn auth_cookie_reply(key: &AuthKey, c: [u8; 16], id: RequestId) -> AuthDatagram {
+        let mut d = [0; AUTH_DATAGRAM_LEN];
+        CookieReply { cookie: Cookie(c) }.encode_authenticated(key, id, &mut d);
+        d
+    }
+
+    fn auth_pose(key: &AuthKey, seq: u32, session: u64) -> AuthDatagram {
+        let mut t = PoseTelegram::invalid(Flags::default(), seq, 1_000 + u64::from(seq), None);
+        t.mode = Mode::Tracker;
+        t.sigma_m = [0.01; 3];
+        let mut d = [0; AUTH_DATAGRAM_LEN];
+        t.encode_authenticated(key, session, &mut d);
+        d
+    }
+
+    #[test]
+    fn with_a_key_only_fresh_authentic_datagrams_of_this_session_count() {
+        let key = test_key();
+        let (d, daemon) = fake_daemon();
+        let mut sub = Subscriber::connect(daemon, None)
+            .unwrap()
+            .with_auth_key(test_key());
+        let session = sub.session();
+        assert!(sub.is_authenticated() && session != 0);
+        let k = key.clone();
+        let server = std::thread::spawn(move || {
+            let (r, id, from) = auth_request_from(&d, &k);
+            assert_eq!(
+                (r.op, r.cookie, id),
+                (
+                    Op::Subscribe,
+                    Cookie::ZERO,
+                    RequestId { session, number: 1 }
+                )
+            );
+            let first_reply = auth_cookie_reply(&k, [7; 16], id);
+            d.send_to(&first_reply, from).unwrap();
+            let (r, id2, _) = auth_request_from(&d, &k);
+            assert_eq!((r.cookie, id2.number), (Cookie([7; 16]), 2));
+            d.send_to(&auth_pose(&k, 0, session), from).unwrap();
+            // The attacks, each from the daemon's own address:
+            let other = AuthKey::new([9; 32]);
+            let attacks: Vec<Vec<u8>> = vec![
+                // the genuine first reply again (request 1 was answered),
+                first_reply.to_vec(),
+                // a reply to a request never sent,
+                auth_cookie_reply(
+                    &k,
+                    [8; 16],
+                    RequestId {
+                        session,
+                        number: 99,
+                    },
+                )
+                .to_vec(),
+                // a reply of another session,
+                auth_cookie_reply(
+                    &k,
+                    [8; 16],
+                    RequestId {
+                        session: session ^ 1,
+                        number: 3,
+                    },
+                )
+                .to_vec(),
+                // a forged reply and telegram (another key),
+                auth_cookie_reply(&other, [8; 16], RequestId { session, number: 3 }).to_vec(),
+                auth_pose(&other, 5, session).to_vec(),
+                // a telegram of another session,
+                auth_pose(&k, 6, session ^ 0x55).to_vec(),
+                // the acknowledging telegram again,
+                auth_pose(&k, 0, session).to_vec(),
+                // unauthenticated forms,
+                pose(7).to_vec(),
+                cookie_reply([8; 16]).to_vec(),
+            ];
+            for a in &attacks {
+                d.send_to(a, from).unwrap();
+            }
+            d.send_to(&auth_pose(&k, 1, session), from).unwrap();
+            // Nothing above may make the client send a request.
+            d.set_read_timeout(Some(Duration::from_millis(150)))
+                .unwrap();
+            let mut b = [0u8; 200];
+            assert!(
+                d.recv_from(&mut b).is_err(),
+                "a request in answer to an attack"
+            );
+            attacks.len()
+        });
+        sub.subscribe(STEP).unwrap();
+        assert_eq!(sub.recv(STEP).unwrap().unwrap().telegram.sequence, 0);
+        assert_eq!(sub.recv(STEP).unwrap().unwrap().telegram.sequence, 1);
+        let attacks = server.join().unwrap() as u64;
+        assert!(sub.recv(Duration::from_millis(50)).unwrap().is_none());
+        let c = *sub.counters();
+        assert_eq!(sub.cookie(), Cookie([7; 16]));
+        assert_eq!(
+            (c.telegrams, c.cookies_received, c.requests_sent),
+            (2, 1, 2)
+        );
+        assert_eq!(c.forged, 2);
+        assert_eq!(c.replayed, 5);
+        assert_eq!(c.malformed.unauthenticated, 2);
+        assert_eq!(c.forged + c.replayed + c.other_malformed, attacks);
+    }
+
+    #[test]
+    fn with_a_key_against_the_real_table() {
+        let (d, daemon) = fake_daemon();
+        let server = std::thread::spawn(move || {
+            let output = OutputConfig {
+                auth_key: Some(test_key()),
+                ..OutputConfig::default()
+            };
+            let mut table = SubscriptionTable::new(&output, [3; 16]);
+            let key = table.auth_key().unwrap().clone();
+            let start = Instant::now();
+            let now = || Timestamp(start.elapsed().as_nanos() as i64);
+            let mut b = [0u8; 200];
+            d.set_read_timeout(Some(Duration::from_millis(5))).unwrap();
+            let mut events = Vec::new();
+            while start.elapsed() < STEP && !events.contains(&Event::Unsubscribed) {
+                if let Ok((n, from)) = d.recv_from(&mut b) {
+                    let r = table.on_datagram(now(), from, &b[..n]);
+                    events.push(r.event);
+                    if let Some(reply) = r.datagram {
+                        d.send_to(reply.as_bytes(), from).unwrap();
+                    }
+                }
+                let t = now();
+                let due: Vec<_> = table.due(t, 100.0, Mode::Invalid).collect();
+                for dispatch in due {
+                    let mut tel = PoseTelegram::invalid(Flags::default(), 0, realtime_ns(), None);
+                    dispatch.apply(&mut tel);
+                    let mut out = [0; AUTH_DATAGRAM_LEN];
+                    tel.encode_authenticated(&key, dispatch.session, &mut out);
+                    d.send_to(&out, dispatch.addr).unwrap();
+                }
+            }
+            events
+        });
+        let mut sub = Subscriber::connect(daemon, None)
+            .unwrap()
+            .with_auth_key(test_key());
+        sub.set_renew_interval(Duration::from_millis(50));
+        sub.subscribe(STEP).unwrap();
+        let mut seqs = Vec::new();
+        let until = Instant::now() + Duration::from_millis(300);
+        while Instant::now() < until {
+            if let Some(rx) = sub.recv(Duration::from_millis(100)).unwrap() {
+                seqs.push(rx.telegram.sequence);
+            }
+        }
+        sub.unsubscribe().unwrap();
+        let events = server.join().unwrap();
+        assert_eq!(seqs[0], 0);
+        assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "{seqs:?}");
+        assert!(seqs.len() > 5, "{seqs:?}");
+        assert_eq!(events[..2], [Event::CookieIssued, Event::Subscribed]);
+        assert!(events.iter().filter(|e| **e == Event::Renewed).count() >= 2);
+        assert_eq!(events.last(), Some(&Event::Unsubscribed));
+        let c = sub.counters();
+        assert_eq!(
+            c.forged + c.replayed + c.foreign + c.other_malformed,
+            0,
+            "{c:?}"
+        );
+    }
+
+    #[test]
+    fn a_keyed_client_and_a_plain_daemon_do_not_talk() {
+        // The plain table refuses TFSA as malformed; a plain client refuses
+        // TFPA as needing a key: neither mistakes the other's datagrams.
+        let mut plain = SubscriptionTable::new(&OutputConfig::default(), [3; 16]);
+        let mut req = [0u8; AUTH_DATAGRAM_LEN];
+        SubscriptionRequest {
+            op: Op::Subscribe,
+            cookie: Cookie::ZERO,
+        }
+        .encode_authenticated(
+            &test_key(),
+            RequestId {
+                session: 1,
+                number: 1,
+            },
+            &mut req,
+        );
+        let r = plain.on_datagram(Timestamp(0), "127.0.0.1:5000".parse().unwrap(), &req);
+        assert_eq!(r.datagram, None);
+        assert_eq!(plain.counters().malformed.needs_key, 1);
+        let (d, daemon) = fake_daemon();
+        let mut sub = Subscriber::connect(daemon, None).unwrap();
+        let me = SocketAddr::from(([127, 0, 0, 1], sub.local_addr().unwrap().port()));
+        d.send_to(&auth_pose(&test_key(), 0, sub.session()), me)
+            .unwrap();
+        assert!(sub.recv(Duration::from_millis(100)).unwrap().is_none());
+        assert_eq!(sub.counters().malformed.needs_key, 1);
     }
 }

@@ -215,6 +215,9 @@ pub struct OutputConfig {
     pub rate_hz: f64,
     pub lease_s: f64,
     pub max_subscribers: usize,
+    /// Most leases one host (IP address) holds at once, 1 to
+    /// [`MAX_SUBSCRIBERS`].
+    pub max_per_host: usize,
     pub allow: Vec<IpNetwork>,
     pub destinations: Vec<SocketAddr>,
     pub sick_destinations: Vec<SocketAddr>,
@@ -226,6 +229,13 @@ pub struct OutputConfig {
     pub multicast_interface: Option<Ipv4Addr>,
     /// Whether multicast telegrams loop back to listeners on this host.
     pub multicast_loop: bool,
+    /// `auth_key_file`, resolved against the config file's directory: a
+    /// file readable by its owner only holding the shared key.
+    pub auth_key_file: Option<PathBuf>,
+    /// The key read from `auth_key_file` when the config was loaded: with
+    /// it every datagram of the stream is authenticated
+    /// (docs/udp-output.md, "Authenticated telegrams").
+    pub auth_key: Option<crate::protocol::auth::AuthKey>,
 }
 
 impl Default for OutputConfig {
@@ -235,6 +245,7 @@ impl Default for OutputConfig {
             rate_hz: 100.0,
             lease_s: 10.0,
             max_subscribers: 32,
+            max_per_host: 4,
             allow: vec![IpNetwork {
                 addr: IpAddr::from([127, 0, 0, 0]),
                 prefix_len: 8,
@@ -244,6 +255,8 @@ impl Default for OutputConfig {
             multicast_ttl: 1,
             multicast_interface: None,
             multicast_loop: true,
+            auth_key_file: None,
+            auth_key: None,
         }
     }
 }
@@ -822,12 +835,14 @@ mod raw {
         pub rate_hz: Num,
         pub lease_s: Num,
         pub max_subscribers: Option<Spanned<i64>>,
+        pub max_per_host: Option<Spanned<i64>>,
         pub allow: Option<Vec<Spanned<String>>>,
         pub destinations: Option<Vec<Spanned<String>>>,
         pub sick_destinations: Option<Vec<Spanned<String>>>,
         pub multicast_ttl: Option<Spanned<i64>>,
         pub multicast_interface: Str,
         pub multicast_loop: Option<bool>,
+        pub auth_key_file: Str,
     }
 
     /// The alignment file, as written.
@@ -1326,6 +1341,36 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
             }
         },
     };
+    let max_per_host = match &o.max_per_host {
+        None => d.max_per_host,
+        Some(v) => match usize::try_from(*v.get_ref()) {
+            Ok(n) if (1..=MAX_SUBSCRIBERS).contains(&n) => n,
+            _ => {
+                c.push(
+                    v.span(),
+                    "output.max_per_host",
+                    format!(
+                        "{} is out of range; expected an integer from 1 to {MAX_SUBSCRIBERS}",
+                        v.get_ref()
+                    ),
+                );
+                d.max_per_host
+            }
+        },
+    };
+    // Read now, so check-config judges the key itself, not just the path.
+    let auth_key_file = o
+        .auth_key_file
+        .as_ref()
+        .map(|v| resolve_relative(path, Path::new(v.get_ref().trim())));
+    let auth_key = auth_key_file
+        .as_ref()
+        .zip(o.auth_key_file.as_ref())
+        .and_then(|(p, v)| {
+            read_auth_key(p)
+                .map_err(|e| c.push(v.span(), "output.auth_key_file", e))
+                .ok()
+        });
     let allow = match &o.allow {
         None => d.allow.clone(),
         Some(list) => list
@@ -1348,6 +1393,7 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
         rate_hz: c.positive(&o.rate_hz, "output.rate_hz", d.rate_hz, "a rate in Hz"),
         lease_s: c.positive(&o.lease_s, "output.lease_s", d.lease_s, "a time in seconds"),
         max_subscribers,
+        max_per_host,
         allow,
         destinations: c.socket_addrs(&o.destinations, "output.destinations"),
         sick_destinations: c.socket_addrs(&o.sick_destinations, "output.sick_destinations"),
@@ -1379,6 +1425,8 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
             }
         }),
         multicast_loop: o.multicast_loop.unwrap_or(d.multicast_loop),
+        auth_key_file,
+        auth_key,
     };
     for (addr, field) in output
         .destinations
@@ -1554,7 +1602,6 @@ fn validate_health(c: &mut Checker<'_>, h: &Spanned<raw::Health>, path: &Path) -
 /// right for two vehicles. A password or TLS key file readable by group or
 /// others is refused (it holds a secret).
 fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> MqttConfig {
-    use std::os::unix::fs::PermissionsExt as _;
     let raw = m.get_ref();
     let table = m.span();
     // A topic level: no MQTT wildcard or separator, no control characters.
@@ -1644,30 +1691,8 @@ fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> Mq
             }
         },
     };
-    // A file that must exist; `secret`: readable by its owner only.
     let file = |c: &mut Checker<'_>, v: &Option<Spanned<String>>, key: &str, secret: bool| {
-        let s = v.as_ref()?;
-        let field = format!("mqtt.{key}");
-        let p = resolve_relative(path, Path::new(s.get_ref().trim()));
-        match std::fs::metadata(&p) {
-            Ok(meta) if meta.is_file() => {
-                let mode = meta.permissions().mode() & 0o777;
-                if secret && mode & 0o077 != 0 {
-                    c.push(s.span(), &field, format!("{} is readable or writable by group or others (mode {mode:04o}); it holds a secret: chmod 600 it, owned by the service user", p.display()));
-                }
-            }
-            Ok(_) => c.push(
-                s.span(),
-                &field,
-                format!("{} is not a regular file", p.display()),
-            ),
-            Err(e) => c.push(
-                s.span(),
-                &field,
-                format!("cannot read {}: {e}", p.display()),
-            ),
-        }
-        Some(p)
+        checked_file(c, path, v, &format!("mqtt.{key}"), secret)
     };
     let password_file = file(c, &raw.password_file, "password_file", true);
     let tls_ca = file(c, &raw.tls_ca, "tls_ca", false);
@@ -1732,6 +1757,67 @@ fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> Mq
         rate_hz,
         map_transform,
     }
+}
+
+/// A file named by the config that must exist (resolved against the
+/// config file's directory); `secret`: readable by its owner only
+/// ([`secret_mode_problem`]). Problems are pushed at the value's span under
+/// `field`; the path is returned whenever a value was given.
+fn checked_file(
+    c: &mut Checker<'_>,
+    config_path: &Path,
+    v: &Option<Spanned<String>>,
+    field: &str,
+    secret: bool,
+) -> Option<PathBuf> {
+    let s = v.as_ref()?;
+    let p = resolve_relative(config_path, Path::new(s.get_ref().trim()));
+    match std::fs::metadata(&p) {
+        Ok(meta) if meta.is_file() => {
+            if let Some(problem) = secret.then(|| secret_mode_problem(&p, &meta)).flatten() {
+                c.push(s.span(), field, problem);
+            }
+        }
+        Ok(_) => c.push(
+            s.span(),
+            field,
+            format!("{} is not a regular file", p.display()),
+        ),
+        Err(e) => c.push(s.span(), field, format!("cannot read {}: {e}", p.display())),
+    }
+    Some(p)
+}
+
+/// What is wrong with the permissions of a file that holds a secret: any
+/// access by group or others.
+fn secret_mode_problem(p: &Path, meta: &std::fs::Metadata) -> Option<String> {
+    use std::os::unix::fs::PermissionsExt as _;
+    let mode = meta.permissions().mode() & 0o777;
+    (mode & 0o077 != 0).then(|| format!("{} is readable or writable by group or others (mode {mode:04o}); it holds a secret: chmod 600 it, owned by the service user", p.display()))
+}
+
+/// The key of an `output.auth_key_file` (or `listen --auth-key-file`):
+/// a regular file readable by its owner only, as for
+/// `mqtt.password_file`, holding 64 hexadecimal digits
+/// ([`crate::protocol::auth::AuthKey::from_hex_text`]). The error names
+/// the file and what is wrong.
+pub fn read_auth_key(p: &Path) -> Result<crate::protocol::auth::AuthKey, String> {
+    use std::io::Read as _;
+    let meta = std::fs::metadata(p).map_err(|e| format!("cannot read {}: {e}", p.display()))?;
+    if !meta.is_file() {
+        return Err(format!("{} is not a regular file", p.display()));
+    }
+    if let Some(problem) = secret_mode_problem(p, &meta) {
+        return Err(problem);
+    }
+    // A key file is 64 digits and a newline; read a little more than that
+    // at most, so a wrong path (a log, /dev/zero) is refused, not slurped.
+    let mut text = String::new();
+    std::fs::File::open(p)
+        .and_then(|f| f.take(256).read_to_string(&mut text))
+        .map_err(|e| format!("cannot read {}: {e}", p.display()))?;
+    crate::protocol::auth::AuthKey::from_hex_text(&text)
+        .map_err(|e| format!("{}: {e}", p.display()))
 }
 
 /// `host`, `host:port`, `[v6]` or `[v6]:port`.
@@ -2540,6 +2626,81 @@ sick_destinations = ["192.168.0.10:5010", "192.168.0.11:5010"]
         assert_eq!(c.output.allow[1].to_string(), "::1/128");
         assert_eq!(c.output.destinations.len(), 1);
         assert_eq!(c.output.sick_destinations.len(), 2);
+    }
+
+    #[test]
+    fn output_max_per_host_range() {
+        let c = parse(&format!("{MINIMAL}[output]\nmax_per_host = 4096\n"), p()).unwrap();
+        assert_eq!(c.output.max_per_host, 4096);
+        assert_eq!(parse(MINIMAL, p()).unwrap().output.max_per_host, 4);
+        for bad in ["0", "-1", "4097", "99999999999"] {
+            let e = one_error(&format!("{MINIMAL}[output]\nmax_per_host = {bad}\n"));
+            assert_eq!(
+                (e.field.as_str(), e.location.line, e.location.column),
+                ("output.max_per_host", 7, 16),
+                "{e}"
+            );
+            assert!(e.message.contains("from 1 to 4096"), "{e}");
+        }
+    }
+
+    #[test]
+    fn output_auth_key_file_is_secret_and_holds_a_key() {
+        use std::os::unix::fs::PermissionsExt as _;
+        let dir = scratch_dir("auth-key");
+        let key = dir.join("auth.key");
+        let config = dir.join("trackfuse.toml");
+        // Relative to the config file's directory; value at line 7, column 17.
+        let text = format!("{MINIMAL}[output]\nauth_key_file = \"auth.key\"\n");
+        let hex = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff";
+        std::fs::write(&key, format!("{hex}\n")).unwrap();
+        let at = |e: &InputError| (e.field.clone(), e.location.line, e.location.column);
+        let expected = ("output.auth_key_file".to_string(), 7, 17);
+        // The same rule, and message, as mqtt.password_file.
+        for mode in [0o644, 0o640, 0o604, 0o660] {
+            std::fs::set_permissions(&key, std::fs::Permissions::from_mode(mode)).unwrap();
+            let e = parse(&text, &config).expect_err("readable by others");
+            assert_eq!(e.len(), 1, "{e:#?}");
+            assert_eq!(at(&e[0]), expected);
+            assert!(
+                e[0].message.contains(&format!("{mode:04o}")) && e[0].message.contains("chmod 600"),
+                "{}",
+                e[0]
+            );
+        }
+        std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
+        let o = parse(&text, &config).unwrap().output;
+        assert_eq!(o.auth_key_file.as_deref(), Some(key.as_path()));
+        assert_eq!(
+            o.auth_key,
+            Some(crate::protocol::auth::AuthKey::from_hex_text(hex).unwrap())
+        );
+        // What the file holds is judged too, naming the file.
+        for (content, why) in [
+            ("", "found 0 characters"),
+            ("0011", "found 4 characters"),
+            (&"0".repeat(64), "all zeros"),
+            (&format!("{}zz", &hex[..62]), "not a hexadecimal digit"),
+            (&"a".repeat(300), "found 256 characters"),
+        ] {
+            std::fs::write(&key, content).unwrap();
+            let e = parse(&text, &config).expect_err("a bad key");
+            assert_eq!(e.len(), 1, "{e:#?}");
+            assert_eq!(at(&e[0]), expected);
+            assert!(
+                e[0].message.contains(why) && e[0].message.contains("auth.key"),
+                "{}",
+                e[0]
+            );
+        }
+        // Missing, or not a file.
+        std::fs::remove_file(&key).unwrap();
+        let e = parse(&text, &config).expect_err("missing");
+        assert!(e[0].message.contains("cannot read"), "{}", e[0]);
+        std::fs::create_dir(&key).unwrap();
+        let e = parse(&text, &config).expect_err("a directory");
+        assert!(e[0].message.contains("not a regular file"), "{}", e[0]);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

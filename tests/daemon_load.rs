@@ -124,7 +124,13 @@ fn daemon_at_400_hz_with_8_subscribers_is_light() {
     let listen = support::daemon::loopback_listen();
     let daemon = Daemon::start(
         &dir,
-        &config_for(&scenario, &devices, listen, "rate_hz = 100.0"),
+        // The eight subscribers are all on 127.0.0.1.
+        &config_for(
+            &scenario,
+            &devices,
+            listen,
+            &format!("rate_hz = 100.0\nmax_per_host = {SUBSCRIBERS}"),
+        ),
         listen,
     );
     let pid = daemon.pid();

@@ -70,6 +70,8 @@ fn the_daemon_per_sample_path_allocates_nothing() {
     let mut engine = RewindingEngine::new(Engine::new(support::engine_config(&s)));
     let output = OutputConfig {
         max_subscribers: 8,
+        // All eight are on 127.0.0.1.
+        max_per_host: 8,
         // The leases outlast the run (renewals are not per-sample work).
         lease_s: 1e6,
         ..OutputConfig::default()

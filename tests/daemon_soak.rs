@@ -555,7 +555,10 @@ fn daemon_soaks_under_faults_with_32_subscribers() {
             &scenario,
             &devices,
             listen,
-            &format!("rate_hz = {RATE_HZ:?}\nmax_subscribers = {SUBSCRIBERS}"),
+            // All subscribers are on 127.0.0.1.
+            &format!(
+                "rate_hz = {RATE_HZ:?}\nmax_subscribers = {SUBSCRIBERS}\nmax_per_host = {SUBSCRIBERS}"
+            ),
         ),
         listen,
     );

@@ -1,23 +1,35 @@
 #![no_main]
 //! Everything the daemon decodes from a UDP datagram: subscription
-//! requests (through the subscription table, as the publisher does), pose
-//! telegrams (`listen`), cookie replies and SICK messages. No panic.
+//! requests (through the subscription table, as the publisher does, plain
+//! and with a key), pose telegrams (`listen`), cookie replies, their
+//! authenticated forms, and SICK messages. No panic.
 
 use libfuzzer_sys::fuzz_target;
 use std::net::SocketAddr;
 use trackfuse::config::OutputConfig;
 use trackfuse::core::time::Timestamp;
+use trackfuse::protocol::auth::AuthKey;
 use trackfuse::protocol::sick;
 use trackfuse::protocol::subscriptions::SubscriptionTable;
 use trackfuse::protocol::telegram::{CookieReply, PoseTelegram, SubscriptionRequest};
 
 fuzz_target!(|data: &[u8]| {
+    let key = AuthKey::new([9; 32]);
     let _ = PoseTelegram::decode(data);
     let _ = SubscriptionRequest::decode(data);
     let _ = CookieReply::decode(data);
+    let _ = PoseTelegram::decode_authenticated(data, &key);
+    let _ = SubscriptionRequest::decode_authenticated(data, &key);
+    let _ = CookieReply::decode_authenticated(data, &key);
     let _ = sick::decode_result(data);
     let _ = sick::decode_odometry(data);
-    let mut table = SubscriptionTable::new(&OutputConfig::default(), [7; 16]);
     let from: SocketAddr = "127.0.0.1:40000".parse().unwrap();
+    let mut table = SubscriptionTable::new(&OutputConfig::default(), [7; 16]);
+    let _ = table.on_datagram(Timestamp(1_000_000_000), from, data);
+    let keyed = OutputConfig {
+        auth_key: Some(key),
+        ..OutputConfig::default()
+    };
+    let mut table = SubscriptionTable::new(&keyed, [7; 16]);
     let _ = table.on_datagram(Timestamp(1_000_000_000), from, data);
 });

@@ -6,7 +6,7 @@ use std::io::{self, BufWriter, Write};
 use std::net::{SocketAddr, ToSocketAddrs};
 use std::time::{Duration, Instant};
 
-use crate::client::{ClientError, Malformed, Received, Subscriber};
+use crate::client::{ClientError, Received, Refused, Subscriber};
 use crate::error::CliError;
 use crate::protocol::telegram::{MalformedCounters, PoseTelegram};
 
@@ -40,6 +40,11 @@ pub struct ListenArgs {
     /// output.lease_s (10 s by default).
     #[arg(long = "renew-s", value_name = "S", default_value_t = 3.0)]
     pub renew_s: f64,
+    /// The daemon's output.auth_key_file (readable by its owner only):
+    /// speak the authenticated protocol and accept only telegrams with the
+    /// key's MAC.
+    #[arg(long = "auth-key-file", value_name = "PATH")]
+    pub auth_key_file: Option<std::path::PathBuf>,
 }
 
 fn seconds(option: &str, s: f64, allow_zero: bool) -> Result<Duration, CliError> {
@@ -84,25 +89,41 @@ pub fn run(args: &ListenArgs) -> Result<(), CliError> {
         .map(|s| seconds("--duration", s, true))
         .transpose()?;
     let renew = seconds("--renew-s", args.renew_s, false)?;
+    let key = args
+        .auth_key_file
+        .as_deref()
+        .map(|p| {
+            crate::config::read_auth_key(p)
+                .map_err(|e| CliError::Usage(format!("--auth-key-file: {e}")))
+        })
+        .transpose()?;
     let daemon = resolve(&args.addr, args.bind)?;
     let mut sub = Subscriber::connect(daemon, args.bind).map_err(|e| {
         let at = args.bind.map_or(String::new(), |b| format!(" on {b}"));
         CliError::Runtime(anyhow::anyhow!("cannot open a UDP socket{at}: {e}"))
     })?;
+    if let Some(key) = key {
+        sub = sub.with_auth_key(key);
+    }
     sub.set_renew_interval(renew);
     match sub.subscribe(SUBSCRIBE_TIMEOUT) {
         Ok(()) => {}
         Err(ClientError::NoAnswer { timeout, .. }) => {
             return Err(CliError::Runtime(anyhow::anyhow!(
                 "the daemon at {daemon} did not answer within {} s: check the address (the \
-                 daemon's output.listen), that this host is inside its output.allow, and that \
-                 the daemon runs",
+                 daemon's output.listen), that this host is inside its output.allow, that the \
+                 daemon runs, and that --auth-key-file is given exactly when the daemon has an \
+                 output.auth_key_file, with its key",
                 timeout.as_secs_f64()
             )));
         }
         Err(e) => return Err(CliError::Runtime(anyhow::anyhow!("{e}"))),
     }
-    eprintln!("subscribed to {daemon}");
+    if sub.is_authenticated() {
+        eprintln!("subscribed to {daemon} (authenticated)");
+    } else {
+        eprintln!("subscribed to {daemon}");
+    }
 
     let outcome = stream(&mut sub, args.count, duration);
     // Courtesy: end the lease now rather than let the daemon send for
@@ -117,6 +138,31 @@ pub fn run(args: &ListenArgs) -> Result<(), CliError> {
             c.other_malformed,
             by_kind(&c.malformed)
         );
+    }
+    if c.foreign > 0 {
+        eprintln!(
+            "trackfuse: dropped {} datagram(s) from addresses other than {daemon}",
+            c.foreign
+        );
+    }
+    if c.replayed > 0 {
+        eprintln!(
+            "trackfuse: dropped {} replayed or duplicated datagram(s) (not later than the last \
+             telegram, of another session, or answering no request)",
+            c.replayed
+        );
+    }
+    if c.forged > 0 {
+        return Err(CliError::Runtime(anyhow::anyhow!(
+            "{} datagram(s) with a wrong MAC arrived from {daemon} and were dropped (forged, \
+             or made with another key){}",
+            c.forged,
+            if c.crc_errors > 0 {
+                format!("; and {} with a bad CRC", c.crc_errors)
+            } else {
+                String::new()
+            }
+        )));
     }
     if c.crc_errors > 0 {
         return Err(CliError::Runtime(anyhow::anyhow!(
@@ -134,6 +180,12 @@ fn by_kind(m: &MalformedCounters) -> String {
         (m.wrong_length, "wrong length"),
         (m.bad_magic, "unknown magic"),
         (m.bad_crc, "bad CRC"),
+        (m.bad_mac, "wrong MAC"),
+        (
+            m.unauthenticated,
+            "unauthenticated (no MAC; does the daemon have no output.auth_key_file?)",
+        ),
+        (m.needs_key, "authenticated (give --auth-key-file)"),
         (m.unknown_mode, "unknown mode"),
         (m.undefined_flags, "undefined flag bits"),
         (m.unknown_op, "unknown operation"),
@@ -177,9 +229,9 @@ fn stream(
             .recv(wait)
             .map_err(|e| CliError::Runtime(anyhow::anyhow!("receiving from {daemon}: {e}")))?;
         let c = sub.counters();
-        let refused = c.crc_errors + c.other_malformed;
+        let refused = c.crc_errors + c.forged + c.replayed + c.foreign + c.other_malformed;
         if refused > refused_seen {
-            show_refused(sub.last_malformed(), refused_seen, refused);
+            show_refused(sub.last_refused(), refused_seen, refused);
             refused_seen = refused;
         }
         let Some(rx) = rx else {
@@ -212,7 +264,7 @@ fn stream(
 }
 
 /// One stderr line per refused datagram, for the first few.
-fn show_refused(last: Option<Malformed>, before: u64, now: u64) {
+fn show_refused(last: Option<Refused>, before: u64, now: u64) {
     if before >= MAX_SHOWN_MALFORMED {
         return;
     }
@@ -225,11 +277,11 @@ fn show_refused(last: Option<Malformed>, before: u64, now: u64) {
         };
         eprintln!(
             "trackfuse: dropped a datagram from {}: {}{also}",
-            m.from, m.error
+            m.from, m.refusal
         );
     }
     if now >= MAX_SHOWN_MALFORMED {
-        eprintln!("trackfuse: further malformed datagrams are counted, not shown");
+        eprintln!("trackfuse: further refused datagrams are counted, not shown");
     }
 }
 
@@ -271,7 +323,12 @@ pub fn write_json(
     write_numbers(out, numbers, &t.attitude)?;
     out.write_all(b",\"sigma_m\":")?;
     write_numbers(out, numbers, &t.sigma_m)?;
-    writeln!(out, ",\"received_unix_ns\":{}}}", rx.received_unix_ns)
+    // A socket address has no character JSON would need to escape.
+    writeln!(
+        out,
+        ",\"from\":\"{}\",\"received_unix_ns\":{}}}",
+        rx.from, rx.received_unix_ns
+    )
 }
 
 /// `[a,b,c]`, non-finite entries as `null`.
@@ -424,7 +481,8 @@ mod tests {
             r#""mode":1,"mode_name":"tracker","reacquired":false,"ahrs_stale":false,"#,
             r#""stationary":true,"since_fix_us":1250,"position_m":[12.345678,-3.5,0.75],"#,
             r#""velocity_mps":[0.5,-0.25,0.0],"attitude_wxyz":[0.70710677,0.0,0.0,0.70710677],"#,
-            r#""sigma_m":[0.000015,0.00002,0.00003],"received_unix_ns":1765530000006000000}"#,
+            r#""sigma_m":[0.000015,0.00002,0.00003],"from":"127.0.0.1:7700","#,
+            r#""received_unix_ns":1765530000006000000}"#,
             "\n"
         );
         assert_eq!(line(t), expected);

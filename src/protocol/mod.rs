@@ -5,6 +5,7 @@
 
 pub mod ahrs;
 pub mod ahrs_text;
+pub mod auth;
 pub mod device;
 pub mod emscon;
 pub mod line;

@@ -14,20 +14,34 @@
 //! address learns its cookie, so a spoofed source never gets a stream
 //! started, and the table keeps no state for sources that have not proven
 //! that (a flood of forged subscribes costs one MAC each and fills nothing).
+//! With `output.auth_key_file` the same handshake runs on the
+//! authenticated `TFSA` / `TFCA` (docs/udp-output.md, "Authenticated
+//! telegrams"): a request without the key's MAC is refused in silence, and
+//! a lease remembers the client's session and its last request number, so
+//! a replayed request is refused too.
+//!
+//! Fairness and cost: one host (IP address) holds at most
+//! `output.max_per_host` leases; the allow-list is checked before anything
+//! else; a source is found through a hash index, and leases lapse from a
+//! list kept in order of expiry, so the work per datagram does not grow
+//! with the number of leases (`benches/subscriptions.rs`).
 //!
 //! Refusals are silent and counted ([`SubscriptionCounters`]); the returned
 //! [`Event`] says what happened so the daemon can log it, rate-limited.
 
+use std::hash::{Hash, Hasher};
 use std::net::SocketAddr;
 
+use siphasher::sip::SipHasher13;
 use siphasher::sip128::SipHasher24;
 
 use crate::config::{IpNetwork, OutputConfig};
 use crate::core::engine::Mode;
 use crate::core::time::Timestamp;
+use crate::protocol::auth::AuthKey;
 use crate::protocol::telegram::{
-    Cookie, CookieReply, Datagram, DecodeError, MalformedCounters, Op, PoseTelegram,
-    SubscriptionRequest,
+    AUTH_DATAGRAM_LEN, AuthDatagram, Cookie, CookieReply, DATAGRAM_LEN, Datagram, DecodeError,
+    MalformedCounters, Op, PoseTelegram, RequestId, SubscriptionRequest,
 };
 
 /// Length of one cookie time slot. A cookie is accepted in the slot it was
@@ -35,12 +49,59 @@ use crate::protocol::telegram::{
 /// slots: the 60..120 s INTERFACES.md asks for.
 pub const COOKIE_SLOT_NS: i64 = 60_000_000_000;
 
-/// What the daemon does with a datagram: send `datagram` (a `TFC1`) back
-/// to its source, or stay silent when it is `None`. The event says why.
+/// What the daemon does with a datagram: send `datagram` (a `TFC1`, or a
+/// `TFCA` with a key) back to its source, or stay silent when it is
+/// `None`. The event says why.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Reply {
-    pub datagram: Option<Datagram>,
+    pub datagram: Option<ReplyDatagram>,
     pub event: Event,
+}
+
+/// A cookie reply to send: 96 bytes (`TFC1`) or 120 (`TFCA`). Derefs to
+/// its bytes.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct ReplyDatagram {
+    bytes: AuthDatagram,
+    len: usize,
+}
+
+impl ReplyDatagram {
+    fn plain(datagram: &Datagram) -> Self {
+        let mut bytes = [0u8; AUTH_DATAGRAM_LEN];
+        bytes[..DATAGRAM_LEN].copy_from_slice(datagram);
+        Self {
+            bytes,
+            len: DATAGRAM_LEN,
+        }
+    }
+
+    fn authenticated(bytes: AuthDatagram) -> Self {
+        Self {
+            bytes,
+            len: AUTH_DATAGRAM_LEN,
+        }
+    }
+
+    pub fn as_bytes(&self) -> &[u8] {
+        &self.bytes[..self.len]
+    }
+}
+
+impl std::ops::Deref for ReplyDatagram {
+    type Target = [u8];
+
+    fn deref(&self) -> &[u8] {
+        self.as_bytes()
+    }
+}
+
+impl std::fmt::Debug for ReplyDatagram {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_tuple("ReplyDatagram")
+            .field(&self.as_bytes())
+            .finish()
+    }
 }
 
 /// What a datagram did to the table.
@@ -69,12 +130,19 @@ pub enum Event {
 pub enum Refusal {
     /// The source address is in no network of `output.allow`.
     OutsideAllow,
-    /// Not a valid `TFS1` request.
+    /// Not a valid `TFS1` request (with a key: not a valid `TFSA`, which
+    /// includes a wrong MAC and an unauthenticated `TFS1`).
     Malformed(DecodeError),
     /// A subscribe from a newcomer while `max_subscribers` leases are held.
     TableFull,
+    /// A subscribe from a newcomer whose host (IP address) already holds
+    /// `max_per_host` leases.
+    HostFull,
     /// An unsubscribe from a source that holds no lease.
     NotSubscribed,
+    /// With a key: a request of the lease's session whose number is not
+    /// above the last one accepted (a replay).
+    Replayed,
 }
 
 /// Counters for the daemon's log and metrics. Every datagram counts in
@@ -97,12 +165,17 @@ pub struct SubscriptionCounters {
     pub static_requests: u64,
     /// Refused: source outside `output.allow`.
     pub outside_allow: u64,
-    /// Refused: malformed request, by kind.
+    /// Refused: malformed request, by kind (with a key, `bad_mac` counts
+    /// forged ones and `unauthenticated` plain `TFS1`).
     pub malformed: MalformedCounters,
     /// Refused: newcomer while the table is full.
     pub table_full: u64,
+    /// Refused: newcomer whose host holds `max_per_host` leases.
+    pub host_full: u64,
     /// Refused: unsubscribe without a lease.
     pub not_subscribed: u64,
+    /// Refused: a replayed authenticated request.
+    pub replayed: u64,
     /// Leases that ran out without a renewal.
     pub lapsed: u64,
     /// Telegrams handed out by [`SubscriptionTable::due`].
@@ -112,7 +185,12 @@ pub struct SubscriptionCounters {
 impl SubscriptionCounters {
     /// Every refused request, whatever the reason.
     pub fn refused(&self) -> u64 {
-        self.outside_allow + self.malformed.total() + self.table_full + self.not_subscribed
+        self.outside_allow
+            + self.malformed.total()
+            + self.table_full
+            + self.host_full
+            + self.not_subscribed
+            + self.replayed
     }
 }
 
@@ -126,6 +204,10 @@ pub struct Dispatch {
     pub sequence: u32,
     /// Flag bit 0 for this destination.
     pub reacquired: bool,
+    /// With a key: the session of the client the lease belongs to, for
+    /// [`PoseTelegram::encode_authenticated`]; 0 for a static destination
+    /// and without a key.
+    pub session: u64,
 }
 
 impl Dispatch {
@@ -158,7 +240,7 @@ pub struct DestinationInfo {
 /// An address as the table compares it: an IPv4 address and its
 /// IPv4-mapped IPv6 form (what a dual-stack socket reports) are the same
 /// peer; the IPv6 flow label is not part of the identity, the scope is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 struct AddrKey {
     ip: [u8; 16],
     port: u16,
@@ -180,7 +262,26 @@ impl AddrKey {
             },
         }
     }
+
+    /// The host: the address without the port.
+    fn host(&self) -> HostKey {
+        HostKey {
+            ip: self.ip,
+            scope: self.scope,
+        }
+    }
 }
+
+/// One host for `max_per_host`: an IP address (IPv4 as mapped) and, for a
+/// link-local IPv6 address, its scope.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+struct HostKey {
+    ip: [u8; 16],
+    scope: u32,
+}
+
+/// No slot (the end of the expiry list).
+const NIL: u32 = u32::MAX;
 
 #[derive(Debug, Clone, Copy)]
 struct Destination {
@@ -196,6 +297,14 @@ struct Destination {
     /// The position jumped (see [`SubscriptionTable::note_jump`]) since the
     /// last telegram sent here.
     jumped: bool,
+    /// With a key: the session of the lease's client and the number of
+    /// its last request accepted (0 and 0 otherwise).
+    session: u64,
+    last_request: u64,
+    /// The neighbours in the expiry list (slot indices, [`NIL`] at the
+    /// ends); leases only.
+    earlier: u32,
+    later: u32,
 }
 
 impl Destination {
@@ -208,6 +317,10 @@ impl Destination {
             last_sent: None,
             last_mode: None,
             jumped: false,
+            session: 0,
+            last_request: 0,
+            earlier: NIL,
+            later: NIL,
         }
     }
 
@@ -217,17 +330,133 @@ impl Destination {
     }
 }
 
+/// A hash map of fixed capacity: open addressing with linear probing at a
+/// load of at most one half, deletion by backward shift (no tombstones, so
+/// it never needs a rehash). Allocates once, at construction. Keyed
+/// SipHash-1-3 with a secret key, so that sources cannot choose ports that
+/// collide.
+#[derive(Debug, Clone)]
+struct FixedMap<K, V> {
+    buckets: Vec<Option<(K, V)>>,
+    mask: usize,
+    len: usize,
+    capacity: usize,
+    hash_key: (u64, u64),
+}
+
+impl<K: Copy + Eq + Hash, V: Copy> FixedMap<K, V> {
+    fn with_capacity(capacity: usize, hash_key: (u64, u64)) -> Self {
+        let n = (2 * capacity).max(8).next_power_of_two();
+        Self {
+            buckets: vec![None; n],
+            mask: n - 1,
+            len: 0,
+            capacity,
+            hash_key,
+        }
+    }
+
+    fn home(&self, key: &K) -> usize {
+        let mut h = SipHasher13::new_with_keys(self.hash_key.0, self.hash_key.1);
+        key.hash(&mut h);
+        h.finish() as usize & self.mask
+    }
+
+    /// The bucket holding `key`, if any.
+    fn position(&self, key: &K) -> Option<usize> {
+        let mut i = self.home(key);
+        loop {
+            match &self.buckets[i] {
+                None => return None,
+                Some((k, _)) if k == key => return Some(i),
+                Some(_) => i = (i + 1) & self.mask,
+            }
+        }
+    }
+
+    fn get(&self, key: &K) -> Option<V> {
+        self.position(key)
+            .and_then(|i| self.buckets[i].map(|(_, v)| v))
+    }
+
+    /// Inserts or replaces; `false` (and nothing changed) when a new key
+    /// would exceed the capacity.
+    fn insert(&mut self, key: K, value: V) -> bool {
+        let mut i = self.home(&key);
+        loop {
+            match &mut self.buckets[i] {
+                Some((k, v)) if *k == key => {
+                    *v = value;
+                    return true;
+                }
+                Some(_) => i = (i + 1) & self.mask,
+                slot @ None => {
+                    if self.len >= self.capacity {
+                        return false;
+                    }
+                    *slot = Some((key, value));
+                    self.len += 1;
+                    return true;
+                }
+            }
+        }
+    }
+
+    fn remove(&mut self, key: &K) -> Option<V> {
+        let mut hole = self.position(key)?;
+        let (_, value) = self.buckets[hole].take()?;
+        self.len -= 1;
+        // Backward shift: pull up every later entry of the probe run that
+        // may live in the hole (its home is not cyclically inside
+        // (hole, j]), so lookups never stop at a false gap.
+        let mut j = hole;
+        loop {
+            j = (j + 1) & self.mask;
+            let Some((k, _)) = &self.buckets[j] else {
+                break;
+            };
+            let home = self.home(k);
+            let stays = if hole <= j {
+                hole < home && home <= j
+            } else {
+                hole < home || home <= j
+            };
+            if !stays {
+                self.buckets[hole] = self.buckets[j].take();
+                hole = j;
+            }
+        }
+        Some(value)
+    }
+
+    fn clear(&mut self) {
+        self.buckets.iter_mut().for_each(|b| *b = None);
+        self.len = 0;
+    }
+}
+
 /// Static destinations and subscriber leases, with their per-destination
 /// stream state. Statics occupy the first slots and never move; leases
-/// follow, in a vector pre-sized so it never grows.
+/// follow, in a vector pre-sized so it never grows. Two fixed-capacity
+/// indexes (address to slot, host to its number of leases) and a list of
+/// the leases in order of expiry, threaded through the slots, make every
+/// datagram's work independent of the number of leases.
 #[derive(Debug, Clone)]
 pub struct SubscriptionTable {
     mac_key: [u8; 16],
+    auth: Option<AuthKey>,
     allow: Vec<IpNetwork>,
     lease_ns: i64,
     max_subscribers: usize,
+    max_per_host: usize,
     n_static: usize,
     slots: Vec<Destination>,
+    by_addr: FixedMap<AddrKey, u32>,
+    per_host: FixedMap<HostKey, u32>,
+    /// The lease that lapses first and the one that lapses last ([`NIL`]
+    /// without leases).
+    earliest: u32,
+    latest: u32,
     counters: SubscriptionCounters,
 }
 
@@ -243,32 +472,67 @@ fn period_ns(rate_hz: f64) -> Option<i64> {
     (rate_hz > 0.0).then(|| (1e9 / rate_hz).ceil() as i64)
 }
 
+fn lease_ns(output: &OutputConfig) -> i64 {
+    ((output.lease_s * 1e9).round() as i64).max(1)
+}
+
+/// The SipHash key of the indexes, derived from the cookie key (so it is
+/// as secret) under a label of its own (so no index hash is a cookie).
+fn index_hash_key(mac_key: &[u8; 16]) -> (u64, u64) {
+    let h = SipHasher24::new_with_key(mac_key)
+        .hash(b"trackfuse subscription index")
+        .as_bytes();
+    let mut k0 = [0u8; 8];
+    let mut k1 = [0u8; 8];
+    k0.copy_from_slice(&h[..8]);
+    k1.copy_from_slice(&h[8..]);
+    (u64::from_le_bytes(k0), u64::from_le_bytes(k1))
+}
+
 impl SubscriptionTable {
-    /// A table for `output`'s lease time, subscriber limit, allow-list and
-    /// static destinations (duplicates merged). `mac_key` must be random
-    /// and secret (16 bytes from the OS generator at daemon start): anyone
-    /// who knows it can forge cookies for any address.
+    /// A table for `output`'s lease time, subscriber limits, allow-list,
+    /// static destinations (duplicates merged) and authentication key.
+    /// `mac_key` must be random and secret (16 bytes from the OS generator
+    /// at daemon start): anyone who knows it can forge cookies for any
+    /// address.
     pub fn new(output: &OutputConfig, mac_key: [u8; 16]) -> Self {
-        let mut slots = Vec::with_capacity(output.destinations.len() + output.max_subscribers);
+        let hash_key = index_hash_key(&mac_key);
+        let statics = output.destinations.len();
+        let mut t = Self {
+            mac_key,
+            auth: output.auth_key.clone(),
+            allow: output.allow.clone(),
+            lease_ns: lease_ns(output),
+            max_subscribers: output.max_subscribers,
+            max_per_host: output.max_per_host,
+            n_static: 0,
+            slots: Vec::with_capacity(statics + output.max_subscribers),
+            by_addr: FixedMap::with_capacity(statics + output.max_subscribers, hash_key),
+            per_host: FixedMap::with_capacity(output.max_subscribers, hash_key),
+            earliest: NIL,
+            latest: NIL,
+            counters: SubscriptionCounters::default(),
+        };
         for &addr in &output.destinations {
             let key = AddrKey::of(addr);
-            if !slots.iter().any(|d: &Destination| d.key == key) {
-                slots.push(Destination::new(addr, None));
+            if t.by_addr.get(&key).is_none() {
+                t.by_addr.insert(key, t.slots.len() as u32);
+                t.slots.push(Destination::new(addr, None));
             }
         }
-        Self {
-            mac_key,
-            allow: output.allow.clone(),
-            lease_ns: ((output.lease_s * 1e9).round() as i64).max(1),
-            max_subscribers: output.max_subscribers,
-            n_static: slots.len(),
-            slots,
-            counters: SubscriptionCounters::default(),
-        }
+        t.n_static = t.slots.len();
+        t
     }
 
     pub fn counters(&self) -> &SubscriptionCounters {
         &self.counters
+    }
+
+    /// The key telegrams are authenticated with (`output.auth_key_file`),
+    /// if any: the publisher then sends `TFPA`
+    /// ([`PoseTelegram::encode_authenticated`] with [`Dispatch::session`]).
+    pub fn auth_key(&self) -> Option<&AuthKey> {
+        self.auth.as_ref()
     }
 
     /// Leases currently held (static destinations not included). Lapsed
@@ -296,8 +560,8 @@ impl SubscriptionTable {
         self.allow.iter().any(|n| n.contains(ip))
     }
 
-    fn find(&self, key: AddrKey) -> Option<usize> {
-        self.slots.iter().position(|d| d.key == key)
+    fn leases_of(&self, host: &HostKey) -> usize {
+        self.per_host.get(host).map_or(0, |n| n as usize)
     }
 
     /// The cookie of `key` in time slot `slot`.
@@ -332,17 +596,102 @@ impl SubscriptionTable {
         current | previous
     }
 
-    /// Drops every lease that has lapsed by `now` (a lease holds while
-    /// `now < expires`).
-    pub fn expire(&mut self, now: Timestamp) {
-        let mut i = self.n_static;
-        while i < self.slots.len() {
-            if self.slots[i].expires.is_some_and(|e| now >= e) {
-                self.slots.swap_remove(i);
-                self.counters.lapsed += 1;
-            } else {
-                i += 1;
+    // -- The expiry list ----------------------------------------------------
+
+    /// Takes lease `i` out of the expiry list.
+    fn unlink(&mut self, i: u32) {
+        let (earlier, later) = {
+            let d = &self.slots[i as usize];
+            (d.earlier, d.later)
+        };
+        match earlier {
+            NIL => self.earliest = later,
+            e => self.slots[e as usize].later = later,
+        }
+        match later {
+            NIL => self.latest = earlier,
+            l => self.slots[l as usize].earlier = earlier,
+        }
+        let d = &mut self.slots[i as usize];
+        d.earlier = NIL;
+        d.later = NIL;
+    }
+
+    /// Puts lease `i` into the expiry list at its place. Searched from the
+    /// end: with one `lease_s` for all, a lease just granted or renewed
+    /// lapses last, so the search stops at once (it walks only after a
+    /// reload shortened `lease_s`, past leases granted under the old one).
+    fn link(&mut self, i: u32) {
+        let expires = self.slots[i as usize].expires;
+        let mut before = self.latest;
+        while before != NIL && self.slots[before as usize].expires > expires {
+            before = self.slots[before as usize].earlier;
+        }
+        let after = match before {
+            NIL => self.earliest,
+            b => self.slots[b as usize].later,
+        };
+        {
+            let d = &mut self.slots[i as usize];
+            d.earlier = before;
+            d.later = after;
+        }
+        match before {
+            NIL => self.earliest = i,
+            b => self.slots[b as usize].later = i,
+        }
+        match after {
+            NIL => self.latest = i,
+            a => self.slots[a as usize].earlier = i,
+        }
+    }
+
+    /// Ends lease `i`: out of the list and the indexes, its slot taken by
+    /// the last lease (whose links and index entry follow it).
+    fn remove_lease(&mut self, i: u32) {
+        self.unlink(i);
+        let key = self.slots[i as usize].key;
+        self.by_addr.remove(&key);
+        let host = key.host();
+        match self.leases_of(&host) {
+            0 | 1 => {
+                self.per_host.remove(&host);
             }
+            n => {
+                self.per_host.insert(host, n as u32 - 1);
+            }
+        }
+        let last = (self.slots.len() - 1) as u32;
+        self.slots.swap_remove(i as usize);
+        if i != last {
+            // The lease that was last now lives at `i`.
+            let (earlier, later, moved) = {
+                let d = &self.slots[i as usize];
+                (d.earlier, d.later, d.key)
+            };
+            match earlier {
+                NIL => self.earliest = i,
+                e => self.slots[e as usize].later = i,
+            }
+            match later {
+                NIL => self.latest = i,
+                l => self.slots[l as usize].earlier = i,
+            }
+            self.by_addr.insert(moved, i);
+        }
+    }
+
+    /// Drops every lease that has lapsed by `now` (a lease holds while
+    /// `now < expires`): from the front of the expiry list, so the cost is
+    /// the number of leases that lapse, not of leases held.
+    pub fn expire(&mut self, now: Timestamp) {
+        while self.earliest != NIL
+            && self.slots[self.earliest as usize]
+                .expires
+                .is_some_and(|e| now >= e)
+        {
+            self.remove_lease(self.earliest);
+            self.counters.lapsed += 1;
         }
     }
 
@@ -358,36 +707,63 @@ impl SubscriptionTable {
             Refusal::OutsideAllow => self.counters.outside_allow += 1,
             Refusal::Malformed(e) => self.counters.malformed.record(&e),
             Refusal::TableFull => self.counters.table_full += 1,
+            Refusal::HostFull => self.counters.host_full += 1,
             Refusal::NotSubscribed => self.counters.not_subscribed += 1,
+            Refusal::Replayed => self.counters.replayed += 1,
         }
         Self::silent(Event::Refused(refusal))
     }
 
+    /// The request in `bytes`: a `TFS1`, or with a key a `TFSA` and what
+    /// ties it to its client.
+    fn decode(
+        &self,
+        bytes: &[u8],
+    ) -> Result<(SubscriptionRequest, Option<RequestId>), DecodeError> {
+        match &self.auth {
+            None => SubscriptionRequest::decode(bytes).map(|r| (r, None)),
+            Some(key) => {
+                SubscriptionRequest::decode_authenticated(bytes, key).map(|(r, id)| (r, Some(id)))
+            }
+        }
+    }
+
     /// Handles one datagram from `source` that arrived at `now`.
     ///
-    /// In order: lapsed leases are dropped; a source outside the
-    /// allow-list, a malformed request, a newcomer's subscribe to a full
-    /// table and an unsubscribe without a lease are refused in silence
+    /// In order: a source outside the allow-list is refused before
+    /// anything else is done; lapsed leases are dropped; a malformed (with
+    /// a key: unauthenticated or forged) request, a newcomer's subscribe to
+    /// a full table or from a host at `max_per_host`, an unsubscribe
+    /// without a lease and a replayed request are refused in silence
     /// (before any cookie is looked at: a cookie would not change the
-    /// answer); a zero, wrong or expired cookie gets a `TFC1`; a valid
-    /// cookie starts, renews or ends the lease.
+    /// answer); a zero, wrong or expired cookie gets a `TFC1` (`TFCA`); a
+    /// valid cookie starts, renews or ends the lease.
     pub fn on_datagram(&mut self, now: Timestamp, source: SocketAddr, bytes: &[u8]) -> Reply {
-        self.expire(now);
         if !self.allowed(source) {
             return self.refuse(Refusal::OutsideAllow);
         }
-        let request = match SubscriptionRequest::decode(bytes) {
+        self.expire(now);
+        let (request, id) = match self.decode(bytes) {
             Ok(r) => r,
             Err(e) => return self.refuse(Refusal::Malformed(e)),
         };
         let key = AddrKey::of(source);
-        let index = self.find(key);
+        let index = self.by_addr.get(&key);
         match (request.op, index) {
             (Op::Subscribe, None) if self.subscribers() >= self.max_subscribers => {
                 return self.refuse(Refusal::TableFull);
             }
+            (Op::Subscribe, None) if self.leases_of(&key.host()) >= self.max_per_host => {
+                return self.refuse(Refusal::HostFull);
+            }
             (Op::Unsubscribe, None) => return self.refuse(Refusal::NotSubscribed),
             _ => {}
+        }
+        if let (Some(id), Some(i)) = (id, index) {
+            let d = &self.slots[i as usize];
+            if d.expires.is_some() && id.session == d.session && id.number <= d.last_request {
+                return self.refuse(Refusal::Replayed);
+            }
         }
         if !self.cookie_valid(now, key, &request.cookie) {
             let event = if request.cookie.is_zero() {
@@ -397,38 +773,63 @@ impl SubscriptionTable {
                 self.counters.bad_cookie += 1;
                 Event::CookieRefreshed
             };
-            let mut datagram = [0u8; 96];
-            CookieReply {
+            let reply = CookieReply {
                 cookie: self.cookie(now, source),
-            }
-            .encode(&mut datagram);
+            };
+            let datagram = match (&self.auth, id) {
+                (Some(k), Some(id)) => {
+                    let mut out = [0u8; AUTH_DATAGRAM_LEN];
+                    reply.encode_authenticated(k, id, &mut out);
+                    ReplyDatagram::authenticated(out)
+                }
+                _ => {
+                    let mut out = [0u8; DATAGRAM_LEN];
+                    reply.encode(&mut out);
+                    ReplyDatagram::plain(&out)
+                }
+            };
             return Reply {
                 datagram: Some(datagram),
                 event,
             };
         }
+        let (session, number) = id.map_or((0, 0), |id| (id.session, id.number));
+        let expires = Timestamp(now.0.saturating_add(self.lease_ns));
         let event = match (request.op, index) {
-            (_, Some(i)) if i < self.n_static => {
+            (_, Some(i)) if (i as usize) < self.n_static => {
                 self.counters.static_requests += 1;
                 Event::StaticDestination
             }
             (Op::Subscribe, Some(i)) => {
-                let d = &mut self.slots[i];
-                d.expires = Some(Timestamp(now.0.saturating_add(self.lease_ns)));
+                let d = &mut self.slots[i as usize];
+                d.expires = Some(expires);
                 d.addr = source;
+                d.session = session;
+                d.last_request = number;
+                self.unlink(i);
+                self.link(i);
                 self.counters.renewed += 1;
                 Event::Renewed
             }
             (Op::Subscribe, None) => {
-                // Room is guaranteed by the check above and the capacity
+                // Room is guaranteed by the checks above and the capacity
                 // reserved at construction: no allocation here.
-                let expires = Timestamp(now.0.saturating_add(self.lease_ns));
-                self.slots.push(Destination::new(source, Some(expires)));
+                let i = self.slots.len() as u32;
+                self.slots.push(Destination {
+                    session,
+                    last_request: number,
+                    ..Destination::new(source, Some(expires))
+                });
+                self.by_addr.insert(key, i);
+                let host = key.host();
+                let n = self.leases_of(&host) as u32;
+                self.per_host.insert(host, n + 1);
+                self.link(i);
                 self.counters.subscribed += 1;
                 Event::Subscribed
             }
             (Op::Unsubscribe, Some(i)) => {
-                self.slots.swap_remove(i);
+                self.remove_lease(i);
                 self.counters.unsubscribed += 1;
                 Event::Unsubscribed
             }
@@ -490,16 +891,18 @@ impl SubscriptionTable {
         }
     }
 
-    /// Applies a reloaded `[output]` (lease time, subscriber limit,
+    /// Applies a reloaded `[output]` (lease time, subscriber limits,
     /// allow-list, static destinations) and keeps the stream state
     /// (sequence, last send, bit 0) of every destination that stays, so a
     /// reload shows no gap and no sequence restart. A new `lease_s` applies
     /// from each lease's next renewal; leases above a lowered
-    /// `max_subscribers` run on until they lapse (the table never evicts);
-    /// leases whose source the new `allow` no longer admits end now, as do
-    /// static destinations no longer listed; a subscriber that becomes a
-    /// static destination keeps its sequence. Returns how many leases
-    /// ended. Allocates (once per reload, never per telegram).
+    /// `max_subscribers` or `max_per_host` run on until they lapse (the
+    /// table never evicts); leases whose source the new `allow` no longer
+    /// admits end now, as do static destinations no longer listed; a
+    /// subscriber that becomes a static destination keeps its sequence.
+    /// The key is not changed (the daemon needs a restart for a new one).
+    /// Returns how many leases ended. Allocates (once per reload, never per
+    /// telegram).
     pub fn reconfigure(&mut self, output: &OutputConfig) -> usize {
         let old = std::mem::take(&mut self.slots);
         let mut slots = Vec::with_capacity(output.destinations.len() + output.max_subscribers);
@@ -512,6 +915,8 @@ impl SubscriptionTable {
             slots.push(Destination {
                 addr,
                 expires: None,
+                session: 0,
+                last_request: 0,
                 ..kept.unwrap_or_else(|| Destination::new(addr, None))
             });
         }
@@ -529,13 +934,45 @@ impl SubscriptionTable {
             }
         }
         // Room for the leases kept above a lowered limit as well, so that
-        // `on_datagram` still never grows the vector.
+        // `on_datagram` still never grows the vector or an index.
         let leases = slots.len() - self.n_static;
-        slots.reserve(output.max_subscribers.saturating_sub(leases));
+        let room = output.max_subscribers.max(leases);
+        slots.reserve(room - leases);
+        let hash_key = index_hash_key(&self.mac_key);
+        self.by_addr = FixedMap::with_capacity(self.n_static + room, hash_key);
+        self.per_host = FixedMap::with_capacity(room, hash_key);
         self.slots = slots;
-        self.lease_ns = ((output.lease_s * 1e9).round() as i64).max(1);
+        self.lease_ns = lease_ns(output);
         self.max_subscribers = output.max_subscribers;
+        self.max_per_host = output.max_per_host;
+        self.reindex();
         ended
+    }
+
+    /// Rebuilds both indexes and the expiry list from the slots.
+    fn reindex(&mut self) {
+        self.by_addr.clear();
+        self.per_host.clear();
+        self.earliest = NIL;
+        self.latest = NIL;
+        let mut leases: Vec<u32> = Vec::with_capacity(self.slots.len());
+        for i in 0..self.slots.len() {
+            let d = &mut self.slots[i];
+            d.earlier = NIL;
+            d.later = NIL;
+            let key = d.key;
+            self.by_addr.insert(key, i as u32);
+            if d.expires.is_some() {
+                leases.push(i as u32);
+                let host = key.host();
+                let n = self.leases_of(&host) as u32;
+                self.per_host.insert(host, n + 1);
+            }
+        }
+        leases.sort_by_key(|&i| self.slots[i as usize].expires);
+        for i in leases {
+            self.link(i);
+        }
     }
 
     /// The earliest time a destination becomes due at `rate_hz` (in the
@@ -578,6 +1015,7 @@ impl Iterator for Due<'_> {
                 addr: d.addr,
                 sequence: d.sequence,
                 reacquired,
+                session: d.session,
             };
             d.sequence = d.sequence.wrapping_add(1);
             d.last_sent = Some(self.now);
@@ -674,7 +1112,8 @@ mod tests {
             [Dispatch {
                 addr: src,
                 sequence: 0,
-                reacquired: false
+                reacquired: false,
+                session: 0,
             }]
         );
         let c = t.counters();
@@ -1237,6 +1676,7 @@ mod tests {
             addr: addr("127.0.0.1:1"),
             sequence: 77,
             reacquired: true,
+            session: 0,
         }
         .apply(&mut tel);
         assert_eq!((tel.sequence, tel.flags.reacquired), (77, true));
@@ -1244,7 +1684,11 @@ mod tests {
 
     #[test]
     fn table_never_grows() {
-        let mut t = SubscriptionTable::new(&config(8, 1.0, &["192.0.2.1:1"]), KEY);
+        let cfg = OutputConfig {
+            max_per_host: 40,
+            ..config(8, 1.0, &["192.0.2.1:1"])
+        };
+        let mut t = SubscriptionTable::new(&cfg, KEY);
         let cap = t.slots.capacity();
         assert!(cap >= 9);
         for k in 0..2_000i64 {
@@ -1276,7 +1720,7 @@ mod tests {
         let now = Timestamp(1_000 * S);
         let first = request(Op::Subscribe, Cookie::ZERO);
         let r = t.on_datagram(now, src, &first);
-        let tfc1 = r.datagram.unwrap();
+        let tfc1: Datagram = r.datagram.unwrap().as_bytes().try_into().unwrap();
         let second = request(Op::Subscribe, cookie_of(&r));
         assert_eq!(t.on_datagram(now, src, &second).event, Event::Subscribed);
         let d: Vec<_> = t.due(now, cfg.rate_hz, Mode::Tracker).collect();
@@ -1300,6 +1744,389 @@ mod tests {
             ("4. TFP1 first telegram", tfp1),
         ] {
             let block = format!("```\n{}```", hex_dump(&bytes));
+            if !doc.contains(&block) {
+                missing.push_str(&format!("{name}:\n{block}\n"));
+            }
+        }
+        assert!(missing.is_empty(), "docs/udp-output.md lacks:\n{missing}");
+    }
+
+    // -----------------------------------------------------------------
+    // max_per_host, the indexes and the expiry list.
+    // -----------------------------------------------------------------
+
+    fn config_per_host(max: usize, per_host: usize) -> OutputConfig {
+        OutputConfig {
+            max_per_host: per_host,
+            ..config(max, 10.0, &["127.0.0.9:7000"])
+        }
+    }
+
+    #[test]
+    fn one_host_holds_at_most_max_per_host_leases() {
+        let mut t = SubscriptionTable::new(&config_per_host(32, 4), KEY);
+        let now = Timestamp(S);
+        let hog = |port: u16| addr(&format!("127.0.0.1:{port}"));
+        for port in 1..=4 {
+            subscribe(&mut t, now, hog(port));
+        }
+        // The fifth port of the same host gets nothing, whatever its
+        // cookie, and its mapped form is the same host.
+        for src in [hog(5), addr("[::ffff:127.0.0.1]:6")] {
+            for cookie in [Cookie::ZERO, t.cookie(now, src)] {
+                let r = t.on_datagram(now, src, &request(Op::Subscribe, cookie));
+                assert_eq!(
+                    r,
+                    Reply {
+                        datagram: None,
+                        event: Event::Refused(Refusal::HostFull)
+                    }
+                );
+            }
+        }
+        assert_eq!(t.counters().host_full, 4);
+        // Another host gets in; the static destination on 127.0.0.9 does
+        // not count for its host.
+        subscribe(&mut t, now, addr("127.0.0.2:1"));
+        for port in 1..=4 {
+            subscribe(&mut t, now, addr(&format!("127.0.0.9:{port}")));
+        }
+        assert_eq!(t.subscribers(), 9);
+        // Members of a full host renew; one leaving makes room.
+        let c1 = t.cookie(now, hog(1));
+        assert_eq!(
+            t.on_datagram(now, hog(1), &request(Op::Subscribe, c1))
+                .event,
+            Event::Renewed
+        );
+        assert_eq!(
+            t.on_datagram(
+                now,
+                hog(2),
+                &request(Op::Unsubscribe, t.cookie(now, hog(2)))
+            )
+            .event,
+            Event::Unsubscribed
+        );
+        subscribe(&mut t, now, hog(5));
+        // And a lapse does too.
+        let later = Timestamp(now.0 + 10 * S);
+        let c6 = t.cookie(later, hog(6));
+        assert_eq!(
+            t.on_datagram(later, hog(6), &request(Op::Subscribe, c6))
+                .event,
+            Event::Subscribed
+        );
+        assert_eq!(t.subscribers(), 1);
+    }
+
+    #[test]
+    fn thirty_one_ports_of_one_host_leave_room_for_a_controller() {
+        // The case of the issue: one host with 31 source ports against a
+        // 32-slot table; a new controller must get in.
+        let mut t = SubscriptionTable::new(&config(32, 10.0, &[]), KEY);
+        let now = Timestamp(S);
+        let mut held = 0;
+        for port in 1..=31u16 {
+            let src = addr(&format!("127.0.0.1:{port}"));
+            let r = t.on_datagram(now, src, &request(Op::Subscribe, t.cookie(now, src)));
+            held += usize::from(r.event == Event::Subscribed);
+        }
+        assert_eq!((held, t.subscribers()), (4, 4));
+        assert_eq!(t.counters().host_full, 27);
+        subscribe(&mut t, now, addr("127.0.0.2:40000"));
+        assert_eq!(t.subscribers(), 5);
+    }
+
+    #[test]
+    fn outside_sources_cost_no_table_work() {
+        let mut t = SubscriptionTable::new(&config(4, 10.0, &[]), KEY);
+        subscribe(&mut t, Timestamp(0), addr("127.0.0.1:1"));
+        // Past the lapse, a datagram from outside neither expires the lease
+        // nor is decoded: only the allow check ran.
+        let r = t.on_datagram(Timestamp(11 * S), addr("10.0.0.1:1"), b"junk");
+        assert_eq!(r.event, Event::Refused(Refusal::OutsideAllow));
+        assert_eq!((t.subscribers(), t.counters().lapsed), (1, 0));
+        t.expire(Timestamp(11 * S));
+        assert_eq!((t.subscribers(), t.counters().lapsed), (0, 1));
+    }
+
+    #[test]
+    fn a_shortened_lease_lapses_on_time_behind_longer_ones() {
+        // Leases granted under the old lease_s stay in the expiry list;
+        // one renewed under a shorter one must still lapse at its own time.
+        let mut t = SubscriptionTable::new(&config(8, 10.0, &[]), KEY);
+        let [a, b, c] = ["127.0.0.1:1", "127.0.0.2:1", "127.0.0.3:1"].map(addr);
+        let ca = subscribe(&mut t, Timestamp(0), a);
+        subscribe(&mut t, Timestamp(S), b);
+        t.reconfigure(&config(8, 2.0, &[]));
+        let r = t.on_datagram(Timestamp(2 * S), a, &request(Op::Subscribe, ca));
+        assert_eq!(r.event, Event::Renewed);
+        subscribe(&mut t, Timestamp(3 * S), c);
+        let alive = |t: &SubscriptionTable| {
+            let mut v: Vec<_> = t.destinations().map(|d| d.addr).collect();
+            v.sort();
+            v
+        };
+        t.expire(Timestamp(4 * S - 1));
+        assert_eq!(alive(&t), [a, b, c]);
+        t.expire(Timestamp(4 * S));
+        assert_eq!(alive(&t), [b, c]);
+        t.expire(Timestamp(5 * S));
+        assert_eq!(alive(&t), [b]);
+        t.expire(Timestamp(11 * S));
+        assert!(alive(&t).is_empty());
+        assert_eq!(t.counters().lapsed, 3);
+    }
+
+    #[test]
+    fn four_thousand_leases_and_a_flood_allocate_nothing_and_stay_consistent() {
+        let max = crate::config::MAX_SUBSCRIBERS;
+        let mut t = SubscriptionTable::new(&config_per_host(max, max), KEY);
+        let cap = (
+            t.slots.capacity(),
+            t.by_addr.buckets.len(),
+            t.per_host.buckets.len(),
+        );
+        // 4096 leases from 64 hosts, granted over 4 s.
+        let src =
+            |k: usize| SocketAddr::from(([127, 0, 1, (k % 64) as u8], 1_000 + (k / 64) as u16));
+        for k in 0..max {
+            let now = Timestamp((k as i64) * MS);
+            let r = t.on_datagram(now, src(k), &request(Op::Subscribe, t.cookie(now, src(k))));
+            assert_eq!(r.event, Event::Subscribed, "{k}");
+        }
+        assert_eq!(t.subscribers(), max);
+        // Half of them renew, in another order; the rest lapse in order.
+        for k in (0..max).rev().filter(|k| k % 2 == 0) {
+            let now = Timestamp(5 * S);
+            assert_eq!(
+                t.on_datagram(now, src(k), &request(Op::Subscribe, t.cookie(now, src(k))))
+                    .event,
+                Event::Renewed
+            );
+        }
+        // The others lapse (at 10 s + k ms, before the renewed ones).
+        t.expire(Timestamp(14_500 * MS));
+        assert_eq!(t.subscribers(), max / 2);
+        for k in 0..max {
+            let held = t.by_addr.get(&AddrKey::of(src(k)));
+            assert_eq!(held.is_some(), k % 2 == 0, "{k}");
+            if let Some(i) = held {
+                assert_eq!(t.slots[i as usize].key, AddrKey::of(src(k)));
+            }
+        }
+        assert_eq!(t.leases_of(&AddrKey::of(src(0)).host()), 64);
+        assert_eq!(t.leases_of(&AddrKey::of(src(1)).host()), 0);
+        t.expire(Timestamp(15 * S));
+        assert_eq!((t.subscribers(), t.by_addr.len, t.per_host.len), (0, 1, 0));
+        assert_eq!(
+            cap,
+            (
+                t.slots.capacity(),
+                t.by_addr.buckets.len(),
+                t.per_host.buckets.len()
+            )
+        );
+    }
+
+    #[test]
+    fn fixed_map_keeps_every_key_through_removals() {
+        // Keys crowded into few buckets (a tiny map at full load) and
+        // removed in every order exercise the backward shift.
+        let mut m: FixedMap<u32, u32> = FixedMap::with_capacity(4, (1, 2));
+        let mut model: HashMap<u32, u32> = HashMap::new();
+        let mut x: u32 = 12345;
+        for step in 0..20_000u32 {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            let k = x % 11;
+            if x.is_multiple_of(3) {
+                assert_eq!(m.remove(&k), model.remove(&k), "step {step}");
+            } else {
+                let fits = model.len() < 4 || model.contains_key(&k);
+                assert_eq!(m.insert(k, step), fits, "step {step}");
+                if fits {
+                    model.insert(k, step);
+                }
+            }
+            assert_eq!(m.len, model.len());
+            for k in 0..11 {
+                assert_eq!(m.get(&k), model.get(&k).copied(), "step {step} key {k}");
+            }
+        }
+    }
+
+    // -----------------------------------------------------------------
+    // Authenticated requests.
+    // -----------------------------------------------------------------
+
+    /// The key of the authenticated worked example: bytes 0x00..0x1f.
+    fn auth_key() -> AuthKey {
+        AuthKey::new(std::array::from_fn(|i| i as u8))
+    }
+
+    fn auth_config() -> OutputConfig {
+        OutputConfig {
+            auth_key: Some(auth_key()),
+            ..config(4, 10.0, &[])
+        }
+    }
+
+    fn auth_request(op: Op, cookie: Cookie, session: u64, number: u64) -> AuthDatagram {
+        let mut b = [0u8; AUTH_DATAGRAM_LEN];
+        SubscriptionRequest { op, cookie }.encode_authenticated(
+            &auth_key(),
+            RequestId { session, number },
+            &mut b,
+        );
+        b
+    }
+
+    fn auth_cookie_of(reply: &Reply) -> (Cookie, RequestId) {
+        let (r, id) =
+            CookieReply::decode_authenticated(&reply.datagram.expect("a TFCA"), &auth_key())
+                .unwrap();
+        (r.cookie, id)
+    }
+
+    #[test]
+    fn authenticated_handshake_refusals_and_replays() {
+        let mut t = SubscriptionTable::new(&auth_config(), KEY);
+        let src = addr("127.0.0.1:40000");
+        let now = Timestamp(1_000 * S);
+        let r = t.on_datagram(now, src, &auth_request(Op::Subscribe, Cookie::ZERO, 77, 1));
+        assert_eq!(r.event, Event::CookieIssued);
+        assert_eq!(r.datagram.unwrap().len(), AUTH_DATAGRAM_LEN);
+        let (cookie, id) = auth_cookie_of(&r);
+        assert_eq!(
+            (cookie, id),
+            (
+                t.cookie(now, src),
+                RequestId {
+                    session: 77,
+                    number: 1
+                }
+            )
+        );
+        // Unauthenticated and forged requests get nothing, even with the
+        // right cookie.
+        let plain = request(Op::Subscribe, cookie);
+        let mut forged = [0u8; AUTH_DATAGRAM_LEN];
+        SubscriptionRequest {
+            op: Op::Subscribe,
+            cookie,
+        }
+        .encode_authenticated(
+            &AuthKey::new([5; 32]),
+            RequestId {
+                session: 77,
+                number: 2,
+            },
+            &mut forged,
+        );
+        let mut altered = auth_request(Op::Subscribe, cookie, 77, 2);
+        altered[100] ^= 1; // the session, after the CRC: only the MAC sees it
+        for bad in [&plain[..], &forged[..], &altered[..]] {
+            let r = t.on_datagram(now, src, bad);
+            assert_eq!(r.datagram, None);
+            assert!(
+                matches!(r.event, Event::Refused(Refusal::Malformed(_))),
+                "{r:?}"
+            );
+        }
+        let m = t.counters().malformed;
+        assert_eq!((m.unauthenticated, m.bad_mac), (1, 2));
+        assert_eq!(t.subscribers(), 0);
+        // The real one subscribes; its replay, and any older number, is
+        // refused; a newer one renews.
+        let second = auth_request(Op::Subscribe, cookie, 77, 2);
+        assert_eq!(t.on_datagram(now, src, &second).event, Event::Subscribed);
+        assert_eq!(t.due(now, 100.0, Mode::Tracker).next().unwrap().session, 77);
+        for replay in [second, auth_request(Op::Unsubscribe, cookie, 77, 1)] {
+            let r = t.on_datagram(now, src, &replay);
+            assert_eq!(
+                r,
+                Reply {
+                    datagram: None,
+                    event: Event::Refused(Refusal::Replayed)
+                }
+            );
+        }
+        assert_eq!(t.counters().replayed, 2);
+        assert_eq!(t.subscribers(), 1);
+        assert_eq!(
+            t.on_datagram(now, src, &auth_request(Op::Subscribe, cookie, 77, 3))
+                .event,
+            Event::Renewed
+        );
+        // A restarted client (new session) on the same port takes the lease
+        // over, sequence and all.
+        assert_eq!(
+            t.on_datagram(now, src, &auth_request(Op::Subscribe, cookie, 78, 1))
+                .event,
+            Event::Renewed
+        );
+        let d = t
+            .due(Timestamp(now.0 + S), 100.0, Mode::Tracker)
+            .next()
+            .unwrap();
+        assert_eq!((d.session, d.sequence), (78, 1));
+        // An expired cookie gets a TFCA answering that very request.
+        let later = Timestamp(now.0 + 130 * S);
+        let r = t.on_datagram(later, src, &auth_request(Op::Subscribe, cookie, 78, 2));
+        assert_eq!(r.event, Event::CookieRefreshed);
+        assert_eq!(
+            auth_cookie_of(&r).1,
+            RequestId {
+                session: 78,
+                number: 2
+            }
+        );
+    }
+
+    /// The authenticated worked example of docs/udp-output.md, byte for
+    /// byte, with each MAC.
+    #[test]
+    fn documented_authenticated_example_matches() {
+        let doc = include_str!("../../docs/udp-output.md");
+        let cfg = OutputConfig {
+            allow: vec!["192.0.2.0/24".parse().unwrap()],
+            auth_key: Some(auth_key()),
+            ..OutputConfig::default()
+        };
+        let mut t = SubscriptionTable::new(&cfg, KEY);
+        let src = addr("192.0.2.10:40000");
+        let now = Timestamp(1_000 * S);
+        let session = 0x0123_4567_89ab_cdef;
+        let first = auth_request(Op::Subscribe, Cookie::ZERO, session, 1);
+        let r = t.on_datagram(now, src, &first);
+        let tfca: AuthDatagram = r.datagram.unwrap().as_bytes().try_into().unwrap();
+        let second = auth_request(Op::Subscribe, auth_cookie_of(&r).0, session, 2);
+        assert_eq!(t.on_datagram(now, src, &second).event, Event::Subscribed);
+        let d: Vec<_> = t.due(now, cfg.rate_hz, Mode::Tracker).collect();
+        let mut tel = PoseTelegram {
+            sequence: 0,
+            flags: Flags {
+                reacquired: false,
+                ..crate::protocol::telegram::tests::sample_telegram().flags
+            },
+            ..crate::protocol::telegram::tests::sample_telegram()
+        };
+        d[0].apply(&mut tel);
+        let mut tfpa = [0u8; AUTH_DATAGRAM_LEN];
+        tel.encode_authenticated(&auth_key(), d[0].session, &mut tfpa);
+        assert!(doc.contains("`000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f`"));
+        let mut missing = String::new();
+        for (name, bytes) in [
+            ("1. TFSA subscribe, zero cookie", first),
+            ("2. TFCA reply", tfca),
+            ("3. TFSA subscribe with the cookie", second),
+            ("4. TFPA first telegram", tfpa),
+        ] {
+            let mac: String = bytes[104..].iter().map(|b| format!("{b:02x}")).collect();
+            let block = format!("MAC `{mac}`:\n\n```\n{}```", hex_dump(&bytes));
             if !doc.contains(&block) {
                 missing.push_str(&format!("{name}:\n{block}\n"));
             }
@@ -1455,6 +2282,7 @@ mod tests {
                                     addr: a,
                                     sequence: d.seq,
                                     reacquired: code == 1 && (lost || d.jumped),
+                                    session: 0,
                                 });
                                 d.seq += 1;
                                 d.last_sent = Some(now);

@@ -1,5 +1,8 @@
 //! The UDP wire formats of INTERFACES.md section 4: the `TFP1` pose
-//! telegram, the `TFS1` subscription request and the `TFC1` cookie reply.
+//! telegram, the `TFS1` subscription request and the `TFC1` cookie reply;
+//! and their authenticated forms `TFPA`, `TFSA` and `TFCA`
+//! (docs/udp-output.md, "Authenticated telegrams"), used instead of them
+//! when a key is set.
 //!
 //! All three are 96 bytes, little-endian, with a CRC-32 (IEEE, zlib's
 //! `crc32`) of bytes 0..92 at offset 92. Equal sizes matter: a reply is
@@ -14,8 +17,18 @@
 //! datagram of some other protocol is reported as such; CRC before the
 //! fields so line corruption is reported as corruption, not as a bogus
 //! field value.
+//!
+//! An authenticated datagram is the 96-byte message of the same kind with
+//! its own magic (CRC and all), followed by the session of the client it
+//! belongs to (u64) and the MAC of everything before ([`AuthKey::mac`]):
+//! 120 bytes. Its decoder checks length, magic, CRC, then the MAC, then
+//! the fields, so corruption, forgery and nonsense are told apart. The
+//! distinct magic and length mean a decoder of the other kind never takes
+//! one for its own: each names the case ([`DecodeError::Unauthenticated`],
+//! [`DecodeError::NeedsKey`]).
 
 use crate::core::engine::{FusedState, Mode};
+use crate::protocol::auth::{AuthKey, MAC_LEN};
 
 /// Every datagram of this protocol (pose, request, reply) is this long.
 pub const DATAGRAM_LEN: usize = 96;
@@ -30,6 +43,23 @@ pub const POSE_MAGIC: [u8; 4] = *b"TFP1";
 pub const REQUEST_MAGIC: [u8; 4] = *b"TFS1";
 /// Magic of the cookie reply (daemon to client).
 pub const COOKIE_MAGIC: [u8; 4] = *b"TFC1";
+
+/// Every authenticated datagram (pose, request, reply) is this long.
+pub const AUTH_DATAGRAM_LEN: usize = 120;
+/// One encoded authenticated datagram.
+pub type AuthDatagram = [u8; AUTH_DATAGRAM_LEN];
+/// Offset of the client's session (u64) in an authenticated datagram.
+pub const SESSION_OFFSET: usize = DATAGRAM_LEN;
+/// Offset of the MAC, which covers the bytes before it.
+pub const MAC_OFFSET: usize = SESSION_OFFSET + 8;
+/// Magic of the authenticated pose telegram.
+pub const AUTH_POSE_MAGIC: [u8; 4] = *b"TFPA";
+/// Magic of the authenticated subscription request.
+pub const AUTH_REQUEST_MAGIC: [u8; 4] = *b"TFSA";
+/// Magic of the authenticated cookie reply.
+pub const AUTH_COOKIE_MAGIC: [u8; 4] = *b"TFCA";
+
+const _: () = assert!(MAC_OFFSET + MAC_LEN == AUTH_DATAGRAM_LEN);
 
 /// `since_fix_us` value meaning "no tracker fix accepted yet".
 pub const NO_FIX: u32 = u32::MAX;
@@ -56,13 +86,16 @@ const R_OP: usize = 4;
 const R_RESERVED: usize = 5; // [u8; 3]
 const R_COOKIE: usize = 8; // [u8; 16]
 const R_PADDING: usize = 24; // [u8; 68]
+// Authenticated request / reply: the request number, then zero padding.
+const R_REQUEST_NUMBER: usize = 24; // u64
+const R_AUTH_PADDING: usize = 32; // [u8; 60]
 
 /// Why a datagram is not a valid message of the kind asked for. One
 /// variant per kind of fault, so counters and logs can tell them apart.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum DecodeError {
-    /// Not 96 bytes long (the length found).
-    #[error("datagram is {0} bytes long, expected 96")]
+    /// Not 96 bytes long (120 authenticated): the length found.
+    #[error("datagram is {0} bytes long, expected 96 (120 when authenticated)")]
     WrongLength(usize),
     /// The first four bytes are not the expected magic.
     #[error("unexpected magic {0:02x?}")]
@@ -70,6 +103,19 @@ pub enum DecodeError {
     /// The CRC-32 at offset 92 does not match bytes 0..92.
     #[error("CRC mismatch: stored {stored:08x}, computed {computed:08x}")]
     BadCrc { stored: u32, computed: u32 },
+    /// Authenticated: the MAC does not match the bytes (forged, altered,
+    /// or made with another key). The CRC was right, so it is not line
+    /// corruption.
+    #[error("MAC mismatch: forged, or made with another key")]
+    BadMac,
+    /// A key is set, but the datagram is the unauthenticated message of
+    /// this magic (`TFP1`, `TFS1`, `TFC1`).
+    #[error("unauthenticated {} datagram where a key is set", magic_name(.0))]
+    Unauthenticated([u8; 4]),
+    /// No key is set, but the datagram is the authenticated message of
+    /// this magic (`TFPA`, `TFSA`, `TFCA`).
+    #[error("authenticated {} datagram, but no key is set", magic_name(.0))]
+    NeedsKey([u8; 4]),
     /// Pose telegram: a mode other than 0, 1 or 2.
     #[error("unknown mode {0}")]
     UnknownMode(u8),
@@ -95,6 +141,9 @@ pub struct MalformedCounters {
     pub wrong_length: u64,
     pub bad_magic: u64,
     pub bad_crc: u64,
+    pub bad_mac: u64,
+    pub unauthenticated: u64,
+    pub needs_key: u64,
     pub unknown_mode: u64,
     pub undefined_flags: u64,
     pub unknown_op: u64,
@@ -109,6 +158,9 @@ impl MalformedCounters {
             DecodeError::WrongLength(_) => &mut self.wrong_length,
             DecodeError::BadMagic(_) => &mut self.bad_magic,
             DecodeError::BadCrc { .. } => &mut self.bad_crc,
+            DecodeError::BadMac => &mut self.bad_mac,
+            DecodeError::Unauthenticated(_) => &mut self.unauthenticated,
+            DecodeError::NeedsKey(_) => &mut self.needs_key,
             DecodeError::UnknownMode(_) => &mut self.unknown_mode,
             DecodeError::UndefinedFlags(_) => &mut self.undefined_flags,
             DecodeError::UnknownOp(_) => &mut self.unknown_op,
@@ -123,6 +175,9 @@ impl MalformedCounters {
         self.wrong_length
             + self.bad_magic
             + self.bad_crc
+            + self.bad_mac
+            + self.unauthenticated
+            + self.needs_key
             + self.unknown_mode
             + self.undefined_flags
             + self.unknown_op
@@ -144,8 +199,59 @@ fn seal(buf: &mut Datagram) {
     buf[CRC_OFFSET..].copy_from_slice(&crc.to_le_bytes());
 }
 
+/// A magic as text when it is printable ASCII (`TFP1`), else its bytes.
+fn magic_name(magic: &[u8; 4]) -> String {
+    if magic.iter().all(|b| b.is_ascii_graphic()) {
+        magic.iter().map(|&b| b as char).collect()
+    } else {
+        format!("{magic:02x?}")
+    }
+}
+
+/// The magic of the other form of a message: the authenticated one's for
+/// an unauthenticated magic and back; `None` for anything else.
+fn counterpart(magic: &[u8; 4]) -> Option<[u8; 4]> {
+    [
+        (POSE_MAGIC, AUTH_POSE_MAGIC),
+        (REQUEST_MAGIC, AUTH_REQUEST_MAGIC),
+        (COOKIE_MAGIC, AUTH_COOKIE_MAGIC),
+    ]
+    .iter()
+    .find_map(|(plain, auth)| {
+        if magic == plain {
+            Some(*auth)
+        } else if magic == auth {
+            Some(*plain)
+        } else {
+            None
+        }
+    })
+}
+
+/// Whether `bytes` has the length and magic of the other form of a
+/// message with `magic` (checked before the length, so that a datagram of
+/// the wrong kind is named as such rather than as a wrong length).
+fn is_counterpart(bytes: &[u8], magic: &[u8; 4], len: usize) -> bool {
+    bytes.len() == len && bytes.get(..4) == counterpart(magic).as_ref().map(|m| &m[..])
+}
+
+/// The CRC check every message shares.
+fn check_crc(buf: &Datagram) -> Result<(), DecodeError> {
+    let stored = u32::from_le_bytes(get(buf, CRC_OFFSET));
+    let computed = crc32(&buf[..CRC_OFFSET]);
+    if stored != computed {
+        return Err(DecodeError::BadCrc { stored, computed });
+    }
+    Ok(())
+}
+
 /// Length, magic and CRC: the checks every message shares.
 fn frame<'a>(bytes: &'a [u8], magic: &[u8; 4]) -> Result<&'a Datagram, DecodeError> {
+    if is_counterpart(bytes, magic, AUTH_DATAGRAM_LEN) {
+        let mut m = [0u8; 4];
+        m.copy_from_slice(&bytes[..4]);
+        return Err(DecodeError::NeedsKey(m));
+    }
     let buf: &Datagram = bytes
         .try_into()
         .map_err(|_| DecodeError::WrongLength(bytes.len()))?;
@@ -153,12 +259,57 @@ fn frame<'a>(bytes: &'a [u8], magic: &[u8; 4]) -> Result<&'a Datagram, DecodeErr
     if &found != magic {
         return Err(DecodeError::BadMagic(found));
     }
-    let stored = u32::from_le_bytes(get(buf, CRC_OFFSET));
-    let computed = crc32(&buf[..CRC_OFFSET]);
-    if stored != computed {
-        return Err(DecodeError::BadCrc { stored, computed });
-    }
+    check_crc(buf)?;
     Ok(buf)
+}
+
+/// Length, magic, CRC and MAC of an authenticated message: its first 96
+/// bytes (laid out as the unauthenticated message's, with this magic) and
+/// the session.
+fn frame_authenticated<'a>(
+    bytes: &'a [u8],
+    magic: &[u8; 4],
+    key: &AuthKey,
+) -> Result<(&'a Datagram, u64), DecodeError> {
+    if is_counterpart(bytes, magic, DATAGRAM_LEN) {
+        let mut m = [0u8; 4];
+        m.copy_from_slice(&bytes[..4]);
+        return Err(DecodeError::Unauthenticated(m));
+    }
+    let buf: &AuthDatagram = bytes
+        .try_into()
+        .map_err(|_| DecodeError::WrongLength(bytes.len()))?;
+    let (body, trailer) = buf.split_at(DATAGRAM_LEN);
+    let body: &Datagram = body.try_into().expect("96 bytes by construction");
+    let found = get::<4>(body, 0);
+    if &found != magic {
+        return Err(DecodeError::BadMagic(found));
+    }
+    check_crc(body)?;
+    if !key.verify(&buf[..MAC_OFFSET], &buf[MAC_OFFSET..]) {
+        return Err(DecodeError::BadMac);
+    }
+    let mut session = [0u8; 8];
+    session.copy_from_slice(&trailer[..8]);
+    Ok((body, u64::from_le_bytes(session)))
+}
+
+/// Makes an authenticated datagram of an encoded (sealed) message: its
+/// magic replaced by `magic` and resealed, the session, the MAC.
+fn authenticate(
+    body: &Datagram,
+    magic: &[u8; 4],
+    session: u64,
+    key: &AuthKey,
+    out: &mut AuthDatagram,
+) {
+    out[..DATAGRAM_LEN].copy_from_slice(body);
+    out[..4].copy_from_slice(magic);
+    let crc = crc32(&out[..CRC_OFFSET]);
+    out[CRC_OFFSET..DATAGRAM_LEN].copy_from_slice(&crc.to_le_bytes());
+    out[SESSION_OFFSET..MAC_OFFSET].copy_from_slice(&session.to_le_bytes());
+    let mac = key.mac(&out[..MAC_OFFSET]);
+    out[MAC_OFFSET..].copy_from_slice(&mac);
 }
 
 /// `N` bytes at a constant offset inside the datagram (in bounds by
@@ -394,7 +545,27 @@ impl PoseTelegram {
     /// flags, reserved fields. Float values are not judged (a listener
     /// shows what was sent).
     pub fn decode(bytes: &[u8]) -> Result<Self, DecodeError> {
-        let b = frame(bytes, &POSE_MAGIC)?;
+        Self::decode_fields(frame(bytes, &POSE_MAGIC)?)
+    }
+
+    /// Encodes the authenticated telegram `TFPA` for the client whose
+    /// session is `session` (0 for a static destination) into `out`.
+    pub fn encode_authenticated(&self, key: &AuthKey, session: u64, out: &mut AuthDatagram) {
+        let mut body = [0u8; DATAGRAM_LEN];
+        self.encode(&mut body);
+        authenticate(&body, &AUTH_POSE_MAGIC, session, key, out);
+    }
+
+    /// Decodes a `TFPA`: length, magic, CRC, MAC, then the fields as
+    /// [`Self::decode`] does. Returns the telegram and its session; whether
+    /// it is fresh (the session this client's, the time later than the last
+    /// one's) is the client's judgement.
+    pub fn decode_authenticated(bytes: &[u8], key: &AuthKey) -> Result<(Self, u64), DecodeError> {
+        let (b, session) = frame_authenticated(bytes, &AUTH_POSE_MAGIC, key)?;
+        Ok((Self::decode_fields(b)?, session))
+    }
+
+    fn decode_fields(b: &Datagram) -> Result<Self, DecodeError> {
         let mode = mode_from_code(b[P_MODE]).ok_or(DecodeError::UnknownMode(b[P_MODE]))?;
         let flags = Flags::from_bits(b[P_FLAGS]).ok_or(DecodeError::UndefinedFlags(b[P_FLAGS]))?;
         if let Some(o) = first_nonzero(b, P_RESERVED_A..P_RESERVED_A + 2)
@@ -490,6 +661,17 @@ pub struct SubscriptionRequest {
     pub cookie: Cookie,
 }
 
+/// What ties an authenticated request, and the reply to it, to one
+/// client: the session it drew at start (offset 96) and the number of the
+/// request within it (offset 24), which the reply echoes. The client
+/// numbers its requests from 1 and takes a reply only to one it sent and
+/// has not had a reply to yet, so a replayed reply is refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct RequestId {
+    pub session: u64,
+    pub number: u64,
+}
+
 impl SubscriptionRequest {
     pub fn encode(&self, out: &mut Datagram) {
         *out = [0; DATAGRAM_LEN];
@@ -503,12 +685,36 @@ impl SubscriptionRequest {
     /// padding 24..92. Strict on purpose: anything else is malformed and
     /// gets no answer (INTERFACES.md section 4a).
     pub fn decode(bytes: &[u8]) -> Result<Self, DecodeError> {
-        let b = frame(bytes, &REQUEST_MAGIC)?;
+        Self::decode_fields(frame(bytes, &REQUEST_MAGIC)?, R_PADDING)
+    }
+
+    /// Encodes the authenticated request `TFSA` into `out`.
+    pub fn encode_authenticated(&self, key: &AuthKey, id: RequestId, out: &mut AuthDatagram) {
+        let mut body = [0u8; DATAGRAM_LEN];
+        self.encode(&mut body);
+        put(&mut body, R_REQUEST_NUMBER, &id.number.to_le_bytes());
+        authenticate(&body, &AUTH_REQUEST_MAGIC, id.session, key, out);
+    }
+
+    /// Decodes a `TFSA`: length, magic, CRC, MAC, then the fields as
+    /// [`Self::decode`] does (padding from offset 32, after the request
+    /// number).
+    pub fn decode_authenticated(
+        bytes: &[u8],
+        key: &AuthKey,
+    ) -> Result<(Self, RequestId), DecodeError> {
+        let (b, session) = frame_authenticated(bytes, &AUTH_REQUEST_MAGIC, key)?;
+        let request = Self::decode_fields(b, R_AUTH_PADDING)?;
+        let number = u64::from_le_bytes(get(b, R_REQUEST_NUMBER));
+        Ok((request, RequestId { session, number }))
+    }
+
+    fn decode_fields(b: &Datagram, padding: usize) -> Result<Self, DecodeError> {
         let op = Op::from_code(b[R_OP]).ok_or(DecodeError::UnknownOp(b[R_OP]))?;
         if let Some(o) = first_nonzero(b, R_RESERVED..R_COOKIE) {
             return Err(DecodeError::NonzeroReserved(o));
         }
-        if let Some(o) = first_nonzero(b, R_PADDING..CRC_OFFSET) {
+        if let Some(o) = first_nonzero(b, padding..CRC_OFFSET) {
             return Err(DecodeError::NonzeroPadding(o));
         }
         Ok(Self {
@@ -535,11 +741,36 @@ impl CookieReply {
     /// Validates length, magic, CRC, bytes 4..8 (byte 4, the request's
     /// operation byte, and the reserved bytes: all zero) and padding.
     pub fn decode(bytes: &[u8]) -> Result<Self, DecodeError> {
-        let b = frame(bytes, &COOKIE_MAGIC)?;
+        Self::decode_fields(frame(bytes, &COOKIE_MAGIC)?, R_PADDING)
+    }
+
+    /// Encodes the authenticated reply `TFCA` to the request `id` into
+    /// `out`.
+    pub fn encode_authenticated(&self, key: &AuthKey, id: RequestId, out: &mut AuthDatagram) {
+        let mut body = [0u8; DATAGRAM_LEN];
+        self.encode(&mut body);
+        put(&mut body, R_REQUEST_NUMBER, &id.number.to_le_bytes());
+        authenticate(&body, &AUTH_COOKIE_MAGIC, id.session, key, out);
+    }
+
+    /// Decodes a `TFCA`: length, magic, CRC, MAC, then the fields as
+    /// [`Self::decode`] does (padding from offset 32). Returns the request
+    /// it answers.
+    pub fn decode_authenticated(
+        bytes: &[u8],
+        key: &AuthKey,
+    ) -> Result<(Self, RequestId), DecodeError> {
+        let (b, session) = frame_authenticated(bytes, &AUTH_COOKIE_MAGIC, key)?;
+        let reply = Self::decode_fields(b, R_AUTH_PADDING)?;
+        let number = u64::from_le_bytes(get(b, R_REQUEST_NUMBER));
+        Ok((reply, RequestId { session, number }))
+    }
+
+    fn decode_fields(b: &Datagram, padding: usize) -> Result<Self, DecodeError> {
         if let Some(o) = first_nonzero(b, R_OP..R_COOKIE) {
             return Err(DecodeError::NonzeroReserved(o));
         }
-        if let Some(o) = first_nonzero(b, R_PADDING..CRC_OFFSET) {
+        if let Some(o) = first_nonzero(b, padding..CRC_OFFSET) {
             return Err(DecodeError::NonzeroPadding(o));
         }
         Ok(Self {

@@ -201,13 +201,18 @@ async fn serve(config: Config, config_path: PathBuf) -> anyhow::Result<()> {
     };
 
     tracing::info!(
-        "trackfuse {} running: AHRS {} ({} baud), tracker {}, telegrams on {} at {} Hz{}",
+        "trackfuse {} running: AHRS {} ({} baud), tracker {}, telegrams on {} at {} Hz{}{}",
         env!("CARGO_PKG_VERSION"),
         ahrs_path.display(),
         config.ahrs.baud,
         tracker_addr,
         listen,
         config.output.rate_hz,
+        if config.output.auth_key.is_some() {
+            " (authenticated)"
+        } else {
+            ""
+        },
         static_destinations(&config)
     );
 
@@ -344,6 +349,13 @@ fn reload(
             running.output.listen
         );
     }
+    if (&new.output.auth_key_file, &new.output.auth_key)
+        != (&running.output.auth_key_file, &running.output.auth_key)
+    {
+        tracing::warn!(
+            "reload: output.auth_key_file or its key changed, but every subscriber holds the running key; it stays until a restart"
+        );
+    }
     let mut changed = Vec::new();
     if new.alignment != running.alignment {
         let turn = new.alignment.c_g_n * running.alignment.c_g_n.transpose();
@@ -356,11 +368,14 @@ fn reload(
     }
     let mut out = new.output;
     out.listen = running.output.listen;
+    out.auth_key_file = running.output.auth_key_file.clone();
+    out.auth_key = running.output.auth_key.clone();
     let (o, r) = (&out, &running.output);
     for (key, differs) in [
         ("rate_hz", o.rate_hz != r.rate_hz),
         ("lease_s", o.lease_s != r.lease_s),
         ("max_subscribers", o.max_subscribers != r.max_subscribers),
+        ("max_per_host", o.max_per_host != r.max_per_host),
         ("allow", o.allow != r.allow),
         ("destinations", o.destinations != r.destinations),
         (

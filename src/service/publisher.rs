@@ -12,6 +12,11 @@
 //! `output.sick_destinations` get the SICK LiDAR-LOC 2 result message
 //! (`protocol::sick`) of the same estimate, on the same schedule, from the
 //! same socket.
+//!
+//! With `output.auth_key_file` every pose telegram is the authenticated
+//! `TFPA` of its destination's session: one HMAC per destination, on the
+//! stack (`protocol::auth`). The SICK message has no room for a MAC and
+//! goes out as it is (docs/operations.md, "Threat model").
 
 use std::io;
 use std::net::{IpAddr, Ipv4Addr, SocketAddr, SocketAddrV6};
@@ -24,9 +29,10 @@ use tokio::sync::mpsc::Receiver;
 use tokio::sync::watch;
 
 use crate::config::OutputConfig;
+use crate::protocol::auth::AuthKey;
 use crate::protocol::sick;
 use crate::protocol::subscriptions::{Event, Refusal, SubscriptionTable};
-use crate::protocol::telegram::{DATAGRAM_LEN, Flags, PoseTelegram};
+use crate::protocol::telegram::{AUTH_DATAGRAM_LEN, DATAGRAM_LEN, Flags, PoseTelegram};
 use crate::service::clock::HostClock;
 use crate::service::fusion::Estimate;
 use crate::service::ratelimit::RateLimit;
@@ -39,7 +45,7 @@ const SICK_SOURCE_ID: u16 = 1;
 
 /// Receive buffer: longer than any valid datagram, so an oversized one is
 /// seen as such (the kernel truncates to the buffer) and refused.
-const RECEIVE_BUFFER: usize = 2 * DATAGRAM_LEN;
+const RECEIVE_BUFFER: usize = 2 * AUTH_DATAGRAM_LEN;
 
 /// Kernel send buffer asked for: a burst to many subscribers fits.
 const SEND_BUFFER_BYTES: usize = 1 << 20;
@@ -76,6 +82,9 @@ pub struct Publisher {
     /// straight to the non-blocking socket.
     socket: AsyncFd<std::net::UdpSocket>,
     table: SubscriptionTable,
+    /// The table's key (`output.auth_key_file`), kept here so the telegrams
+    /// can be signed while the table hands out the destinations.
+    auth: Option<AuthKey>,
     /// `output.sick_destinations`, as static destinations of a table of
     /// their own: the same rate schedule, a message counter per target.
     sick: SubscriptionTable,
@@ -108,6 +117,7 @@ impl Publisher {
         };
         Ok(Self {
             socket: crate::service::reactor::register_readable(socket)?,
+            auth: table.auth_key().cloned(),
             table,
             // Never fed a datagram, so the key signs nothing.
             sick: SubscriptionTable::new(&sick_only, [0; 16]),
@@ -220,7 +230,7 @@ impl Publisher {
         let now = self.clock.now();
         let reply = self.table.on_datagram(now, source, &buf[..n]);
         if let Some(datagram) = reply.datagram {
-            let _ = self.socket.get_ref().send_to(&datagram, source);
+            let _ = self.socket.get_ref().send_to(datagram.as_bytes(), source);
         }
         match reply.event {
             Event::Subscribed => tracing::info!("subscriber {source} joined"),
@@ -233,7 +243,14 @@ impl Publisher {
                         Refusal::TableFull => {
                             "subscriber table full (output.max_subscribers)".to_string()
                         }
+                        Refusal::HostFull => {
+                            "this host holds output.max_per_host subscriptions".to_string()
+                        }
                         Refusal::NotSubscribed => "unsubscribe without a subscription".to_string(),
+                        Refusal::Replayed => {
+                            "replayed request (its number is not above the last one accepted)"
+                                .to_string()
+                        }
                     };
                     tracing::warn!("subscription from {source} refused: {why}{}", suppressed(n));
                 }
@@ -255,7 +272,8 @@ impl Publisher {
         };
         let time_unix_ns = u64::try_from(state.t.0).unwrap_or(0);
         let telegram = PoseTelegram::from_state(state, flags, 0, time_unix_ns, state.since_fix_ns);
-        let mut bytes = [0u8; DATAGRAM_LEN];
+        let mut plain = [0u8; DATAGRAM_LEN];
+        let mut authenticated = [0u8; AUTH_DATAGRAM_LEN];
         let mut sent = 0;
         let mut failed = 0;
         let slack_ns = self
@@ -268,13 +286,22 @@ impl Publisher {
         {
             let mut t = telegram;
             dispatch.apply(&mut t);
-            t.encode(&mut bytes);
+            let bytes: &[u8] = match &self.auth {
+                None => {
+                    t.encode(&mut plain);
+                    &plain
+                }
+                Some(key) => {
+                    t.encode_authenticated(key, dispatch.session, &mut authenticated);
+                    &authenticated
+                }
+            };
             let to = if self.v6 {
                 v4_mapped(dispatch.addr)
             } else {
                 dispatch.addr
             };
-            match self.socket.get_ref().send_to(&bytes, to) {
+            match self.socket.get_ref().send_to(bytes, to) {
                 Ok(_) => sent += 1,
                 Err(e) => {
                     failed += 1;
