@@ -7,15 +7,20 @@
 //!   100 Hz (the `visible` scenario: tracker mode, the full fusion),
 //!   `output.rate_hz = 1000` (every sample makes a telegram), one
 //!   [`Subscriber`];
+//! - `daemon_authenticated`: a second daemon, the same but with
+//!   `output.auth_key_file` (every telegram a `TFPA` with its HMAC, the
+//!   subscriber checking it): the cost of authentication, which may add at
+//!   most 10 % to the daemon's median;
 //! - `relay`: a thread that reads another pty's slave (blocking, through
 //!   serialport: a poll and a read) and sends each chunk in one UDP
 //!   datagram, no processing. The floor: a pty hop, a wake-up, a read, a
 //!   send, a UDP hop.
 //!
-//! Both streams run all the time at 200 Hz each, half a period apart (the
-//! scenario's samples, paced in real time); every iteration of either
-//! benchmark writes one line to each and waits for each answer, so the two
-//! are measured under the same load, interleaved, and every iteration
+//! The three streams run all the time at 200 Hz each, a quarter and half
+//! a period apart (the scenario's samples, paced in real time; the two
+//! daemons take turns going first); every iteration of any benchmark
+//! writes one line to each and waits for each answer, so the three are
+//! measured under the same load, interleaved, and every iteration
 //! contributes one latency to each list. Criterion reports the timed lane
 //! of each benchmark (means, pulled about by the scheduler's outliers); the
 //! tables printed at the end (median, 99th percentile, over every
@@ -54,6 +59,7 @@ use trackfuse::config::LengthUnit;
 use trackfuse::core::engine::{AhrsSample, Mode, TrackerReport};
 use trackfuse::core::time::Timestamp;
 use trackfuse::protocol::ahrs_text::encode_ahrs_line;
+use trackfuse::protocol::auth::AuthKey;
 use trackfuse::protocol::line::MAX_LINE_LEN;
 use trackfuse::protocol::tracker_text::encode_tracker_line;
 use trackfuse::sim::scenario::{Scenario, Simulation};
@@ -291,6 +297,9 @@ impl Drop for Tracker {
     }
 }
 
+/// The key of the authenticated lane, as its file holds it.
+const KEY_HEX: &str = "3b7e5a1c9d2f4e6a8b0c1d2e3f405162738495a6b7c8d9eaf0b1c2d3e4f50617";
+
 /// The daemon, its AHRS pty and one subscriber.
 struct DaemonLane {
     master: TTYPort,
@@ -307,31 +316,51 @@ struct DaemonLane {
 }
 
 impl DaemonLane {
-    fn start(feed: Arc<Feed>) -> Self {
+    /// With `authenticated`, the daemon has an `output.auth_key_file` and
+    /// the subscriber its key.
+    fn start(feed: Arc<Feed>, authenticated: bool) -> Self {
         let (master, slave) = TTYPort::pair().expect("a pty pair");
         let slave_path = PathBuf::from(slave.name().unwrap());
         // The daemon opens the slave itself.
         drop(slave);
         let tracker = Tracker::start(feed);
-        let dir =
-            std::env::temp_dir().join(format!("trackfuse-bench-latency-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!(
+            "trackfuse-bench-latency-{}-{}",
+            std::process::id(),
+            if authenticated { "auth" } else { "plain" }
+        ));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         let scenario = Scenario::by_name("visible", 1).unwrap();
         let listen: SocketAddr = format!("127.0.0.1:{}", free_udp_port()).parse().unwrap();
-        let config = format!(
+        let mut config = format!(
             "{}connect = \"{}\"\nprotocol = \"text\"\nunit = \"mm\"\n\n[ahrs]\ndevice = \"{}\"\n\n[output]\nlisten = \"{}\"\nallow = [\"127.0.0.0/8\"]\nrate_hz = 1000.0\n",
             scenario.config_toml(),
             tracker.addr,
             slave_path.display(),
             listen
         );
+        if authenticated {
+            use std::os::unix::fs::PermissionsExt as _;
+            let key = dir.join("auth.key");
+            std::fs::write(&key, KEY_HEX).unwrap();
+            std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
+            config.push_str("auth_key_file = \"auth.key\"\n");
+        }
         let daemon = Daemon::start(&dir, &config, listen);
         daemon.wait_for_log("AHRS device", Duration::from_secs(5));
         daemon.wait_for_log("connected", Duration::from_secs(5));
         // While the AHRS is silent the timer streams at rate_hz, so this
         // returns at once.
-        let sub = daemon.subscribe();
+        let sub = if authenticated {
+            let mut s = Subscriber::connect(listen, None)
+                .unwrap()
+                .with_auth_key(AuthKey::from_hex_text(KEY_HEX).unwrap());
+            s.subscribe(Duration::from_secs(5)).expect("subscribed");
+            s
+        } else {
+            daemon.subscribe()
+        };
         Self {
             master,
             sub,
@@ -397,31 +426,41 @@ struct Rig {
     feed: Arc<Feed>,
     relay: Relay,
     daemon: DaemonLane,
+    authenticated: DaemonLane,
     /// The next sample.
     k: u64,
     last_step: Instant,
     relay_trips: Vec<Trip>,
     daemon_trips: Vec<Trip>,
+    authenticated_trips: Vec<Trip>,
     relay_misses: u64,
     daemon_misses: u64,
+    authenticated_misses: u64,
 }
+
+/// One step's round trips: relay, daemon, authenticated daemon.
+type Trips = (Option<Trip>, Option<(Trip, Mode)>, Option<(Trip, Mode)>);
 
 impl Rig {
     fn start() -> Self {
         let feed = Arc::new(Feed::new());
         let relay = Relay::start();
-        let daemon = DaemonLane::start(feed.clone());
+        let daemon = DaemonLane::start(feed.clone(), false);
+        let authenticated = DaemonLane::start(feed.clone(), true);
         let mut rig = Self {
             // The first step counts as after a pause.
             last_step: feed.start,
             feed,
             relay,
             daemon,
+            authenticated,
             k: 0,
             relay_trips: Vec::with_capacity(1 << 16),
             daemon_trips: Vec::with_capacity(1 << 16),
+            authenticated_trips: Vec::with_capacity(1 << 16),
             relay_misses: 0,
             daemon_misses: 0,
+            authenticated_misses: 0,
         };
         rig.settle();
         rig
@@ -434,26 +473,32 @@ impl Rig {
         while run < SETTLED_STEPS {
             assert!(
                 Instant::now() < give_up,
-                "the daemon did not settle in tracker mode:\n{}",
-                self.daemon.daemon.log().join("\n")
+                "the daemons did not settle in tracker mode:\n{}\n{}",
+                self.daemon.daemon.log().join("\n"),
+                self.authenticated.daemon.log().join("\n")
             );
-            match self.step().1 {
-                Some((_, Mode::Tracker)) => run += 1,
+            match self.step() {
+                (_, Some((_, Mode::Tracker)), Some((_, Mode::Tracker))) => run += 1,
                 _ => run = 0,
             }
         }
         self.relay_trips.clear();
         self.daemon_trips.clear();
+        self.authenticated_trips.clear();
         self.relay_misses = 0;
         self.daemon_misses = 0;
-        self.daemon.modes = [0; 3];
-        self.daemon.stale_skipped = 0;
+        self.authenticated_misses = 0;
+        for lane in [&mut self.daemon, &mut self.authenticated] {
+            lane.modes = [0; 3];
+            lane.stale_skipped = 0;
+        }
     }
 
-    /// One sample to each lane: the daemon's at its due time, the relay's
-    /// half a period later (so the daemon's samples reach it on time, in
-    /// step with the tracker's fixes). Returns both round trips.
-    fn step(&mut self) -> (Option<Trip>, Option<(Trip, Mode)>) {
+    /// One sample to each lane: the daemons' at its due time and a
+    /// quarter period later (taking turns, so neither is always the one
+    /// on time, in step with the tracker's fixes), the relay's half a
+    /// period later. Returns the three round trips.
+    fn step(&mut self) -> Trips {
         let now = Instant::now();
         if now - self.last_step > PAUSE {
             // A pause (criterion between benchmarks): skip the samples
@@ -466,6 +511,7 @@ impl Rig {
             }
             self.relay.drain();
             self.daemon.drain();
+            self.authenticated.drain();
         }
         let sample = self.feed.ahrs(self.k);
         self.k += 1;
@@ -474,15 +520,34 @@ impl Rig {
         let line = &buf[..n];
         let due = self.feed.at(sample.t);
 
-        sleep_until(due);
-        let d = self.daemon.round_trip(line, sample.t.0);
-        match d {
-            Some((trip, _)) => self.daemon_trips.push(trip),
-            None => {
-                // Match afresh after the drain of the next step.
-                self.daemon_misses += 1;
-                self.daemon.anchor = None;
-                self.last_step = self.feed.start;
+        let plain_first = self.k.is_multiple_of(2);
+        let (mut d, mut a) = (None, None);
+        for turn in 0..2 {
+            sleep_until(due + Duration::from_micros(1250 * turn));
+            let (lane, trips, misses, out) = if (turn == 0) == plain_first {
+                (
+                    &mut self.daemon,
+                    &mut self.daemon_trips,
+                    &mut self.daemon_misses,
+                    &mut d,
+                )
+            } else {
+                (
+                    &mut self.authenticated,
+                    &mut self.authenticated_trips,
+                    &mut self.authenticated_misses,
+                    &mut a,
+                )
+            };
+            *out = lane.round_trip(line, sample.t.0);
+            match *out {
+                Some((trip, _)) => trips.push(trip),
+                None => {
+                    // Match afresh after the drain of the next step.
+                    *misses += 1;
+                    lane.anchor = None;
+                    self.last_step = self.feed.start;
+                }
             }
         }
 
@@ -492,10 +557,10 @@ impl Rig {
             Some(trip) => self.relay_trips.push(trip),
             None => self.relay_misses += 1,
         }
-        if d.is_some() {
+        if d.is_some() && a.is_some() {
             self.last_step = Instant::now();
         }
-        (r, d)
+        (r, d, a)
     }
 
     fn report(&self) {
@@ -510,7 +575,7 @@ impl Rig {
             |v: &[Trip]| -> Vec<u64> { v.iter().map(|t| t.write.as_nanos() as u64).collect() };
         println!();
         println!(
-            "latency of an AHRS line, pty master -> UDP datagram received, loopback; the two lanes interleaved at 200 Hz each, over every iteration of both benchmarks"
+            "latency of an AHRS line, pty master -> UDP datagram received, loopback; the three lanes interleaved at 200 Hz each, over every iteration of every benchmark"
         );
         for (title, f) in [
             (
@@ -524,17 +589,19 @@ impl Rig {
         ] {
             let r = Stats::of(&f(&self.relay_trips));
             let d = Stats::of(&f(&self.daemon_trips));
+            let a = Stats::of(&f(&self.authenticated_trips));
             println!("  {title}:");
             println!(
-                "    {:<8} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}",
+                "    {:<13} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7}",
                 "", "n", "min us", "median", "p90", "p99", "max", "missed"
             );
             for (name, s, missed) in [
                 ("relay", &r, self.relay_misses),
                 ("daemon", &d, self.daemon_misses),
+                ("authenticated", &a, self.authenticated_misses),
             ] {
                 println!(
-                    "    {:<8} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>7}",
+                    "    {:<13} {:>7} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>7}",
                     name, s.n, s.min, s.median, s.p90, s.p99, s.max, missed
                 );
             }
@@ -543,6 +610,12 @@ impl Rig {
                 d.median / r.median,
                 d.median - r.median,
                 d.p99 / r.p99
+            );
+            println!(
+                "    authenticated / daemon: median {:.3} (authentication adds {:+.1} us; target <= 1.10), p99 {:.2}",
+                a.median / d.median,
+                a.median - d.median,
+                a.p99 / d.p99
             );
         }
         let quick = |v: &[Trip]| {
@@ -561,20 +634,30 @@ impl Rig {
             quick(&self.relay_trips),
             quick(&self.daemon_trips)
         );
-        let m = self.daemon.modes;
+        for (name, lane) in [
+            ("daemon", &self.daemon),
+            ("authenticated", &self.authenticated),
+        ] {
+            let m = lane.modes;
+            println!(
+                "  {name} telegrams matched: {} tracker mode, {} dead reckoning, {} invalid; {} stale-flagged (timer) skipped",
+                m[1], m[2], m[0], lane.stale_skipped
+            );
+            let log = lane.daemon.log();
+            let warnings: Vec<&String> = log.iter().filter(|l| l.contains("WARN")).collect();
+            println!("  {name} warnings: {}", warnings.len());
+            for w in warnings.iter().take(3) {
+                println!("    {w}");
+            }
+            if let Some(line) = log.iter().rev().find(|l| l.contains("mode=")) {
+                println!("  {name}'s last status line: {line}");
+            }
+        }
+        let c = self.authenticated.sub.counters();
         println!(
-            "  daemon telegrams matched: {} tracker mode, {} dead reckoning, {} invalid; {} stale-flagged (timer) skipped",
-            m[1], m[2], m[0], self.daemon.stale_skipped
+            "  authenticated subscriber: {} telegrams, {} forged, {} replayed, {} foreign, {} malformed",
+            c.telegrams, c.forged, c.replayed, c.foreign, c.other_malformed
         );
-        let log = self.daemon.daemon.log();
-        let warnings: Vec<&String> = log.iter().filter(|l| l.contains("WARN")).collect();
-        println!("  daemon warnings: {}", warnings.len());
-        for w in warnings.iter().take(3) {
-            println!("    {w}");
-        }
-        if let Some(line) = log.iter().rev().find(|l| l.contains("mode=")) {
-            println!("  daemon's last status line: {line}");
-        }
     }
 }
 
@@ -636,6 +719,16 @@ fn latency(c: &mut Criterion) {
             let mut total = Duration::ZERO;
             for _ in 0..iters {
                 total += rig.step().1.map_or(ANSWER_TIMEOUT, |(t, _)| t.latency);
+            }
+            total
+        })
+    });
+    group.bench_function("daemon_authenticated", |b| {
+        let rig = rig.get_or_insert_with(Rig::start);
+        b.iter_custom(|iters| {
+            let mut total = Duration::ZERO;
+            for _ in 0..iters {
+                total += rig.step().2.map_or(ANSWER_TIMEOUT, |(t, _)| t.latency);
             }
             total
         })
