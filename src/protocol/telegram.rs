@@ -1238,6 +1238,78 @@ pub(crate) mod tests {
             let _ = PoseTelegram::decode(&bytes);
             let _ = SubscriptionRequest::decode(&bytes);
             let _ = CookieReply::decode(&bytes);
+            let key = AuthKey::new([0x33; 32]);
+            let _ = PoseTelegram::decode_authenticated(&bytes, &key);
+            let _ = SubscriptionRequest::decode_authenticated(&bytes, &key);
+            let _ = CookieReply::decode_authenticated(&bytes, &key);
+        }
+
+        #[test]
+        fn without_the_key_nothing_authenticates(
+            body in proptest::collection::vec(any::<u8>(), 104),
+            mac in any::<[u8; 16]>(),
+            magic in prop_oneof![Just(AUTH_POSE_MAGIC), Just(AUTH_REQUEST_MAGIC), Just(AUTH_COOKIE_MAGIC)],
+        ) {
+            // A forger's best: the right magic and CRC, any session and
+            // fields, a MAC guessed (or made with another key).
+            let mut b = [0u8; AUTH_DATAGRAM_LEN];
+            b[..104].copy_from_slice(&body);
+            b[..4].copy_from_slice(&magic);
+            let crc = crc32(&b[..CRC_OFFSET]);
+            b[CRC_OFFSET..DATAGRAM_LEN].copy_from_slice(&crc.to_le_bytes());
+            b[MAC_OFFSET..].copy_from_slice(&mac);
+            let key = AuthKey::new([0x33; 32]);
+            let expected = if magic == AUTH_POSE_MAGIC { DecodeError::BadMac } else { DecodeError::BadMagic(magic) };
+            prop_assert_eq!(PoseTelegram::decode_authenticated(&b, &key).err(), Some(expected));
+            let expected = if magic == AUTH_REQUEST_MAGIC { DecodeError::BadMac } else { DecodeError::BadMagic(magic) };
+            prop_assert_eq!(SubscriptionRequest::decode_authenticated(&b, &key).err(), Some(expected));
+            let expected = if magic == AUTH_COOKIE_MAGIC { DecodeError::BadMac } else { DecodeError::BadMagic(magic) };
+            prop_assert_eq!(CookieReply::decode_authenticated(&b, &key).err(), Some(expected));
+            let other = AuthKey::new([0x34; 32]);
+            let signed = other.mac(&b[..MAC_OFFSET]);
+            b[MAC_OFFSET..].copy_from_slice(&signed);
+            prop_assert!(PoseTelegram::decode_authenticated(&b, &key).is_err());
+            prop_assert!(SubscriptionRequest::decode_authenticated(&b, &key).is_err());
+            prop_assert!(CookieReply::decode_authenticated(&b, &key).is_err());
+        }
+
+        #[test]
+        fn authenticated_round_trips_and_any_bit_flip_is_caught(
+            t in arb_telegram(),
+            session in any::<u64>(),
+            number in any::<u64>(),
+            cookie in any::<[u8; 16]>(),
+            unsub in any::<bool>(),
+            bit in 0usize..(AUTH_DATAGRAM_LEN * 8),
+        ) {
+            let key = AuthKey::new([0x33; 32]);
+            let mut b = [0u8; AUTH_DATAGRAM_LEN];
+            t.encode_authenticated(&key, session, &mut b);
+            let (d, s) = PoseTelegram::decode_authenticated(&b, &key).unwrap();
+            prop_assert_eq!((encoded(&d), s), (encoded(&t), session));
+            // The plain decoder names it and does not take it.
+            prop_assert_eq!(PoseTelegram::decode(&b), Err(DecodeError::NeedsKey(AUTH_POSE_MAGIC)));
+            let mut flipped = b;
+            flipped[bit / 8] ^= 1 << (bit % 8);
+            prop_assert!(PoseTelegram::decode_authenticated(&flipped, &key).is_err());
+
+            let id = RequestId { session, number };
+            let op = if unsub { Op::Unsubscribe } else { Op::Subscribe };
+            let r = SubscriptionRequest { op, cookie: Cookie(cookie) };
+            r.encode_authenticated(&key, id, &mut b);
+            prop_assert_eq!(SubscriptionRequest::decode_authenticated(&b, &key), Ok((r, id)));
+            prop_assert!(CookieReply::decode_authenticated(&b, &key).is_err());
+            flipped = b;
+            flipped[bit / 8] ^= 1 << (bit % 8);
+            prop_assert!(SubscriptionRequest::decode_authenticated(&flipped, &key).is_err());
+            let c = CookieReply { cookie: Cookie(cookie) };
+            c.encode_authenticated(&key, id, &mut b);
+            prop_assert_eq!(CookieReply::decode_authenticated(&b, &key), Ok((c, id)));
+            prop_assert!(SubscriptionRequest::decode_authenticated(&b, &key).is_err());
+            // The unauthenticated form is named as such.
+            let mut plain = [0u8; DATAGRAM_LEN];
+            c.encode(&mut plain);
+            prop_assert_eq!(CookieReply::decode_authenticated(&plain, &key), Err(DecodeError::Unauthenticated(COOKIE_MAGIC)));
         }
 
         #[test]
