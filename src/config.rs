@@ -1341,6 +1341,23 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
             }
         },
     };
+    let allow = match &o.allow {
+        None => d.allow.clone(),
+        Some(list) => list
+            .iter()
+            .filter_map(|v| match v.get_ref().trim().parse::<IpNetwork>() {
+                Ok(n) => Some(n),
+                Err(why) => {
+                    c.push(
+                        v.span(),
+                        "output.allow",
+                        format!("{:?} is not a network: {why}; expected CIDR notation such as \"192.168.0.0/16\"", v.get_ref()),
+                    );
+                    None
+                }
+            })
+            .collect(),
+    };
     let max_per_host = match &o.max_per_host {
         None => d.max_per_host,
         Some(v) => match usize::try_from(*v.get_ref()) {
@@ -1371,30 +1388,13 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
                 .map_err(|e| c.push(v.span(), "output.auth_key_file", e))
                 .ok()
         });
-    let allow = match &o.allow {
-        None => d.allow.clone(),
-        Some(list) => list
-            .iter()
-            .filter_map(|v| match v.get_ref().trim().parse::<IpNetwork>() {
-                Ok(n) => Some(n),
-                Err(why) => {
-                    c.push(
-                        v.span(),
-                        "output.allow",
-                        format!("{:?} is not a network: {why}; expected CIDR notation such as \"192.168.0.0/16\"", v.get_ref()),
-                    );
-                    None
-                }
-            })
-            .collect(),
-    };
     let output = OutputConfig {
         listen,
         rate_hz: c.positive(&o.rate_hz, "output.rate_hz", d.rate_hz, "a rate in Hz"),
         lease_s: c.positive(&o.lease_s, "output.lease_s", d.lease_s, "a time in seconds"),
         max_subscribers,
-        max_per_host,
         allow,
+        max_per_host,
         destinations: c.socket_addrs(&o.destinations, "output.destinations"),
         sick_destinations: c.socket_addrs(&o.sick_destinations, "output.sick_destinations"),
         multicast_ttl: match &o.multicast_ttl {

@@ -89,6 +89,7 @@ pub fn run(args: &ListenArgs) -> Result<(), CliError> {
         .map(|s| seconds("--duration", s, true))
         .transpose()?;
     let renew = seconds("--renew-s", args.renew_s, false)?;
+    let daemon = resolve(&args.addr, args.bind)?;
     let key = args
         .auth_key_file
         .as_deref()
@@ -97,7 +98,6 @@ pub fn run(args: &ListenArgs) -> Result<(), CliError> {
                 .map_err(|e| CliError::Usage(format!("--auth-key-file: {e}")))
         })
         .transpose()?;
-    let daemon = resolve(&args.addr, args.bind)?;
     let mut sub = Subscriber::connect(daemon, args.bind).map_err(|e| {
         let at = args.bind.map_or(String::new(), |b| format!(" on {b}"));
         CliError::Runtime(anyhow::anyhow!("cannot open a UDP socket{at}: {e}"))
