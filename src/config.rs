@@ -29,7 +29,7 @@ use toml::Spanned;
 use crate::core::conventions::{nearest_rotation, orthonormality_error};
 use crate::core::earth::Earth;
 use crate::core::engine::EngineConfig;
-use crate::core::filter::NoiseModel;
+use crate::core::filter::{NoiseModel, TimeOffsetModel};
 use crate::error::{InputError, Location};
 
 /// Standard gravity g0, m/s^2: the unit behind `ug` and `mg` in the noise
@@ -118,6 +118,12 @@ pub struct FusionConfig {
     pub accel_bias_walk_ug_per_rts: f64,
     pub tilt_wander_deg: f64,
     pub tilt_wander_time_s: f64,
+    /// The AHRS heading error's 1 sigma (deg) and correlation time (s).
+    pub heading_wander_deg: f64,
+    pub heading_wander_time_s: f64,
+    /// Raise the accelerometer noise above `accel_noise_ug_per_rthz` to
+    /// what the vehicle shows (docs/fusion.md).
+    pub estimate_accel_noise: bool,
     pub initial_velocity_sigma_mps: f64,
     pub gate_sigma: f64,
     pub reject_reset_s: f64,
@@ -137,6 +143,9 @@ impl Default for FusionConfig {
             accel_bias_walk_ug_per_rts: 10.0,
             tilt_wander_deg: 0.03,
             tilt_wander_time_s: 60.0,
+            heading_wander_deg: 1.0,
+            heading_wander_time_s: 30.0,
+            estimate_accel_noise: true,
             initial_velocity_sigma_mps: 5.0,
             gate_sigma: 5.0,
             reject_reset_s: 0.5,
@@ -154,8 +163,15 @@ pub struct TrackerConfig {
     pub unit: LengthUnit,
     /// No fix for this long counts as an occlusion, ms.
     pub timeout_ms: f64,
-    /// Fixed delay from measurement to arrival, subtracted from its time, ms.
+    /// Delay from measurement to arrival subtracted from its time, ms: the
+    /// prior of the estimated one.
     pub latency_ms: f64,
+    /// 1 sigma of that prior, ms (0: known exactly, not estimated).
+    pub latency_sigma_ms: f64,
+    /// The estimate stays within `latency_ms` plus or minus this, ms.
+    pub latency_bound_ms: f64,
+    /// Estimate the latency (false: hold it at `latency_ms`).
+    pub estimate_latency: bool,
 }
 
 impl Default for TrackerConfig {
@@ -166,6 +182,9 @@ impl Default for TrackerConfig {
             unit: LengthUnit::Millimetre,
             timeout_ms: 50.0,
             latency_ms: 0.0,
+            latency_sigma_ms: 10.0,
+            latency_bound_ms: 50.0,
+            estimate_latency: true,
         }
     }
 }
@@ -666,11 +685,38 @@ impl Config {
                 bias_walk: f.accel_bias_walk_ug_per_rts * micro_g,
                 tilt_sigma: f.tilt_wander_deg.to_radians(),
                 tilt_time: f.tilt_wander_time_s,
+                heading_sigma: f.heading_wander_deg.to_radians(),
+                heading_time: f.heading_wander_time_s,
                 velocity_initial: f.initial_velocity_sigma_mps,
             },
+            time_offset: self.tracker.time_offset_model(0.0),
+            estimate_accel_noise: f.estimate_accel_noise,
         }
     }
 }
+
+impl TrackerConfig {
+    /// The time offset the engine estimates, relative to time stamps that
+    /// already had `latency_ms` subtracted, starting from `initial_s`
+    /// (0 live; a recording's estimate in replay).
+    pub fn time_offset_model(&self, initial_s: f64) -> TimeOffsetModel {
+        let bound = self.latency_bound_ms * 1e-3;
+        if self.estimate_latency && self.latency_sigma_ms > 0.0 {
+            TimeOffsetModel {
+                initial: initial_s.clamp(-bound, bound),
+                sigma: self.latency_sigma_ms * 1e-3,
+                walk: LATENCY_WALK_S_PER_RTS,
+                bound,
+            }
+        } else {
+            TimeOffsetModel::frozen(initial_s.clamp(-bound, bound))
+        }
+    }
+}
+
+/// Random walk of the estimated tracker latency, s/sqrt(s): 1 us/sqrt(s)
+/// lets it follow a slow change (60 us an hour) without wandering on noise.
+pub const LATENCY_WALK_S_PER_RTS: f64 = 1e-6;
 
 /// Seconds to whole nanoseconds (`as` saturates; validated values are far
 /// from the limits).
@@ -780,6 +826,9 @@ mod raw {
         pub accel_bias_walk_ug_per_rts: Num,
         pub tilt_wander_deg: Num,
         pub tilt_wander_time_s: Num,
+        pub heading_wander_deg: Num,
+        pub heading_wander_time_s: Num,
+        pub estimate_accel_noise: Option<bool>,
         pub initial_velocity_sigma_mps: Num,
         pub gate_sigma: Num,
         pub reject_reset_s: Num,
@@ -793,6 +842,9 @@ mod raw {
         pub unit: Str,
         pub timeout_ms: Num,
         pub latency_ms: Num,
+        pub latency_sigma_ms: Num,
+        pub latency_bound_ms: Num,
+        pub estimate_latency: Option<bool>,
     }
 
     #[derive(Debug, Default, Deserialize)]
@@ -1148,6 +1200,21 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
             d.tilt_wander_time_s,
             "a time in seconds",
         ),
+        heading_wander_deg: c.number(
+            &f.heading_wander_deg,
+            "fusion.heading_wander_deg",
+            d.heading_wander_deg,
+            |x| x > 0.0 && x <= 90.0,
+            "an angle in degrees, > 0 and <= 90",
+        ),
+        heading_wander_time_s: c.number(
+            &f.heading_wander_time_s,
+            "fusion.heading_wander_time_s",
+            d.heading_wander_time_s,
+            |x| x >= 0.1 && x <= 1e6,
+            "a time in seconds, 0.1 to 1e6",
+        ),
+        estimate_accel_noise: f.estimate_accel_noise.unwrap_or(d.estimate_accel_noise),
         initial_velocity_sigma_mps: c.positive(
             &f.initial_velocity_sigma_mps,
             "fusion.initial_velocity_sigma_mps",
@@ -1213,12 +1280,28 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
             d.timeout_ms,
             "a time in milliseconds",
         ),
-        latency_ms: c.non_negative(
+        latency_ms: c.number(
             &t.latency_ms,
             "tracker.latency_ms",
             d.latency_ms,
-            "a delay in milliseconds",
+            |x| (0.0..=1000.0).contains(&x),
+            "a delay in milliseconds, 0 to 1000",
         ),
+        latency_sigma_ms: c.number(
+            &t.latency_sigma_ms,
+            "tracker.latency_sigma_ms",
+            d.latency_sigma_ms,
+            |x| (0.0..=1000.0).contains(&x),
+            "an uncertainty in milliseconds, 0 to 1000",
+        ),
+        latency_bound_ms: c.number(
+            &t.latency_bound_ms,
+            "tracker.latency_bound_ms",
+            d.latency_bound_ms,
+            |x| x > 0.0 && x <= 1000.0,
+            "a bound in milliseconds, > 0 and <= 1000",
+        ),
+        estimate_latency: t.estimate_latency.unwrap_or(d.estimate_latency),
     };
 
     // [ahrs]

@@ -11,8 +11,11 @@
 
 use super::conventions::{Euler, quaternion_from_matrix};
 use super::earth::Earth;
-use super::filter::{B, ErrorStateFilter, NoiseModel, PSI, V};
+use super::filter::{
+    B, ErrorStateFilter, FixModel, HEADING, N, NoiseModel, PSI, TAU, TimeOffsetModel, V,
+};
 use super::mechanization::{ForcePolynomial, NavState, advance};
+use super::noise_estimate::{MOVING_SPEED_MPS, NoiseEstimator, ProbeStart};
 use super::time::Timestamp;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -40,6 +43,28 @@ pub const MAX_DIFFERENCING_S: f64 = 0.05;
 pub const GAP_TURN_RATE_SIGMA: f64 = 0.3;
 /// Fewest consecutive rejected fixes before a re-initialisation.
 pub const REJECT_RESET_MIN_FIXES: u32 = 3;
+/// The time offset is learned only while the reflector moves at least
+/// this fast, m/s, ...
+pub const OFFSET_MIN_SPEED_MPS: f64 = 0.1;
+/// ... and its velocity is known to this fraction of itself (1 sigma).
+pub const OFFSET_MAX_VELOCITY_FRACTION: f64 = 0.01;
+/// A fix's change of the corrected force below this, m/s^2, leaves the
+/// interval's force polynomial as it is.
+pub const FORCE_REBUILD_MPS2: f64 = 1e-4;
+/// Gravity's order of magnitude, for the force change an attitude-error
+/// change makes.
+const STANDARD_GRAVITY_MPS2: f64 = 9.81;
+/// The covariance is propagated at least this often, s (and to every fix).
+pub const COVARIANCE_STEP_S: f64 = 0.01;
+/// Time constant with which the offset's reference velocity follows the
+/// filter's, s.
+pub const OFFSET_VELOCITY_TIME_S: f64 = 2.0;
+/// Consecutive fixes outside the gate that agree with each other (a
+/// straight line in time through their residuals, within their noise)
+/// re-initialise the position and velocity at once: dead reckoning has
+/// drifted past the gate, or the AHRS heading stepped, and the fixes say
+/// where the reflector is.
+pub const AGREEING_RUN: usize = 3;
 /// Specific force beyond this (50 g, m/s^2) is not a measurement: refused.
 pub const MAX_SPECIFIC_FORCE: f64 = 500.0;
 /// Fixes farther than this from n's origin (the tracker), m, are refused.
@@ -73,6 +98,12 @@ pub struct EngineConfig {
     /// [`REJECT_RESET_MIN_FIXES`]) re-initialise the position from the fix.
     pub reject_reset_ns: i64,
     pub noise: NoiseModel,
+    /// The tracker's time offset against the AHRS, estimated or frozen.
+    pub time_offset: TimeOffsetModel,
+    /// Raise the accelerometer noise density above `noise.accel_density`
+    /// to what dead reckoning through virtual occlusions shows
+    /// (`core::noise_estimate`).
+    pub estimate_accel_noise: bool,
 }
 
 /// One AHRS sample: eq. 7 attitude and specific force in b.
@@ -185,8 +216,41 @@ pub struct EngineStats {
     pub reacquisitions: u64,
     /// Re-initialisations after persistent rejection or invalid periods.
     pub resets: u64,
+    /// Of those, the ones made from a run of agreeing fixes outside the
+    /// gate ([`AGREEING_RUN`]).
+    pub run_resets: u64,
     /// Normalised innovation squared of the fixes accepted by the gate.
     pub innovations: InnovationStats,
+}
+
+/// What the filter has found about the installation: each estimate with
+/// its 1 sigma, SI units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimates {
+    /// How much later the tracker's fixes are stamped than the AHRS's
+    /// samples of the same instant, beyond what the time stamps already
+    /// had subtracted (`tracker.latency_ms` live; a recording's stamps in
+    /// replay), s.
+    pub time_offset_s: f64,
+    pub time_offset_sigma_s: f64,
+    /// Whether the offset is estimated (else it is held at its prior).
+    pub time_offset_estimated: bool,
+    /// AHRS heading minus the heading the alignment was made with, rad
+    /// (positive: the AHRS's heading is turned counter-clockwise).
+    pub heading_error_rad: f64,
+    pub heading_sigma_rad: f64,
+    /// AHRS tilt error about east and north, rad.
+    pub tilt_rad: [f64; 2],
+    pub tilt_sigma_rad: [f64; 2],
+    /// Accelerometer bias in b, m/s^2.
+    pub bias_mps2: Vector3<f64>,
+    pub bias_sigma_mps2: Vector3<f64>,
+    /// The accelerometer white noise density in use and the configured
+    /// one, m/s^2/sqrt(Hz).
+    pub accel_noise_density: f64,
+    pub accel_noise_configured: f64,
+    /// Virtual occlusions that measured it so far.
+    pub accel_noise_probes: u64,
 }
 
 /// Upper bounds of the [`InnovationStats`] buckets: the 5, 25, 50, 75, 90,
@@ -295,25 +359,141 @@ struct Drained {
     lost_after: bool,
 }
 
-/// Bias and tilt estimates kept across a solution restart after a long
-/// AHRS gap (they describe the sensor, not the motion).
+/// Number of sensor-error states: bias, attitude error, time offset.
+const SENSOR_STATES: usize = N - B;
+
+/// Bias, attitude-error and time-offset estimates kept across a solution
+/// restart after a long AHRS gap (they describe the sensors, not the
+/// motion).
 #[derive(Debug, Clone, Copy)]
 struct SensorErrors {
     bias: Vector3<f64>,
-    tilt: nalgebra::Vector2<f64>,
-    cov_bias: Matrix3<f64>,
-    cov_tilt: nalgebra::Matrix2<f64>,
+    psi: Vector3<f64>,
+    tau: f64,
+    accel_density: f64,
+    cov: nalgebra::SMatrix<f64, SENSOR_STATES, SENSOR_STATES>,
+}
+
+impl SensorErrors {
+    fn of(f: &ErrorStateFilter) -> Self {
+        Self {
+            bias: f.bias,
+            psi: f.psi,
+            tau: f.tau,
+            accel_density: f.accel_density,
+            cov: f
+                .cov
+                .fixed_view::<SENSOR_STATES, SENSOR_STATES>(B, B)
+                .into_owned(),
+        }
+    }
+
+    fn restore(&self, f: &mut ErrorStateFilter) {
+        f.bias = self.bias;
+        f.psi = self.psi;
+        f.tau = self.tau;
+        f.accel_density = self.accel_density;
+        f.cov
+            .fixed_view_mut::<SENSOR_STATES, SENSOR_STATES>(B, B)
+            .copy_from(&self.cov);
+    }
+}
+
+/// A fix outside the gate, kept to see whether the next ones agree.
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    t: Timestamp,
+    /// Fix minus prediction, n, m.
+    residual: Vector3<f64>,
+    /// The fix's noise variance per axis.
+    var: Vector3<f64>,
+}
+
+/// The last [`AGREEING_RUN`] consecutive fixes outside the gate.
+#[derive(Debug, Clone, Copy)]
+struct CandidateRun {
+    buf: [Candidate; AGREEING_RUN],
+    len: usize,
+}
+
+impl CandidateRun {
+    fn new() -> Self {
+        Self {
+            buf: [Candidate {
+                t: Timestamp(0),
+                residual: Vector3::zeros(),
+                var: Vector3::zeros(),
+            }; AGREEING_RUN],
+            len: 0,
+        }
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    fn push(&mut self, c: Candidate) {
+        if self.len == AGREEING_RUN {
+            self.buf.copy_within(1.., 0);
+            self.len -= 1;
+        }
+        self.buf[self.len] = c;
+        self.len += 1;
+    }
+
+    /// The velocity error (n, m/s) and its variance per axis if the run is
+    /// full and its residuals lie on a straight line in time within their
+    /// noise (chi-square of the line fit at most `gate2`, 3 degrees of
+    /// freedom for three 3-D fixes).
+    fn agreeing(&self, gate2: f64) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        if self.len < AGREEING_RUN {
+            return None;
+        }
+        let [a, b, c] = &self.buf;
+        let (t1, t2, t3) = (0.0, b.t.secs_since(a.t), c.t.secs_since(a.t));
+        if !(t3 > t2 && t2 > t1) {
+            return None;
+        }
+        // The residual's component that no straight line explains: its
+        // projection on (t2 - t3, t3 - t1, t1 - t2), orthogonal to both
+        // (1, 1, 1) and the times.
+        let w = [t2 - t3, t3 - t1, t1 - t2];
+        let mut chi2 = 0.0;
+        for axis in 0..3 {
+            let proj = w[0] * a.residual[axis] + w[1] * b.residual[axis] + w[2] * c.residual[axis];
+            let var = w[0] * w[0] * a.var[axis] + w[1] * w[1] * b.var[axis] + w[2] * w[2] * c.var[axis];
+            chi2 += proj * proj / var;
+        }
+        if !(chi2 <= gate2) {
+            return None;
+        }
+        // Least-squares slope (equal weights), and its variance.
+        let mean_t = (t1 + t2 + t3) / 3.0;
+        let dt = [t1 - mean_t, t2 - mean_t, t3 - mean_t];
+        let sxx: f64 = dt.iter().map(|d| d * d).sum();
+        let slope = (a.residual * dt[0] + b.residual * dt[1] + c.residual * dt[2]) / sxx;
+        let var = (a.var * dt[0].powi(2) + b.var * dt[1].powi(2) + c.var * dt[2].powi(2)) / (sxx * sxx);
+        Some((slope, var))
+    }
 }
 
 /// The filtered solution, once a first fix has arrived.
 #[derive(Debug, Clone)]
 struct Solution {
     t: Timestamp,
-    /// Time the covariance has been propagated to (the end of the current
-    /// AHRS interval once the interval has started).
+    /// Time the covariance has been propagated to (at most
+    /// [`COVARIANCE_STEP_S`] before `t`).
     cov_t: Timestamp,
     nav: NavState,
     filter: ErrorStateFilter,
+    /// The velocity (g) the time offset's measurement column is taken at:
+    /// it follows the inertial increments exactly and the filter's
+    /// velocity only slowly ([`OFFSET_VELOCITY_TIME_S`]). Taken at the
+    /// filter's velocity, which jumps by a little at every fix, the column
+    /// would change from fix to fix as if the vehicle jerked, and the
+    /// filter would read those jumps as information on the offset that the
+    /// data do not hold (an overconfident, wandering offset).
+    v_ref_g: Vector3<f64>,
 }
 
 impl Solution {
@@ -335,15 +515,17 @@ impl Solution {
 /// The geometry of one AHRS interval `[t_k, t_k + h]`.
 struct Interval {
     t_k: Timestamp,
-    t_next: Timestamp,
     h: f64,
     force: ForcePolynomial,
     /// Lever arm in g by the measured attitude at both ends (linearly
     /// interpolated between them; the tilt correction is applied at use).
     lever_k: Vector3<f64>,
     lever_next: Vector3<f64>,
-    /// Corrected attitude in n and specific force in g at the interval's end.
+    /// Corrected attitude in n at the interval's end.
     c_b_n_next: Matrix3<f64>,
+    /// The measured attitude and specific force at the interval's end.
+    c_b_g_next: Matrix3<f64>,
+    f_b_next: Vector3<f64>,
     extra_velocity_var: f64,
 }
 
@@ -371,13 +553,16 @@ pub struct Engine {
     carried: Option<SensorErrors>,
     /// Low-passed d/dt of the lever arm in g, m/s.
     lever_rate_g: Vector3<f64>,
+    /// Consecutive fixes outside the gate since the last accepted one.
+    candidates: CandidateRun,
+    /// The accelerometer noise the vehicle shows.
+    noise_estimator: NoiseEstimator,
     stats: EngineStats,
 }
 
 impl Engine {
     pub fn new(cfg: EngineConfig) -> Self {
         Self {
-            cfg,
             prev: None,
             cur: None,
             pending: ReportQueue::new(),
@@ -390,7 +575,10 @@ impl Engine {
             jump: None,
             carried: None,
             lever_rate_g: Vector3::zeros(),
+            candidates: CandidateRun::new(),
+            noise_estimator: NoiseEstimator::new(cfg.noise.accel_density),
             stats: EngineStats::default(),
+            cfg,
         }
     }
 
@@ -400,6 +588,22 @@ impl Engine {
 
     pub fn stats(&self) -> EngineStats {
         self.stats
+    }
+
+    /// The estimated time offset of the fixes and its 1 sigma, s: a fix
+    /// stamped `t` saw the reflector at `t - offset`.
+    pub fn time_offset(&self) -> Option<(f64, f64)> {
+        self.estimates()
+            .map(|e| (e.time_offset_s, e.time_offset_sigma_s))
+    }
+
+    /// The accelerometer noise density a new solution starts with.
+    fn accel_density(&self) -> f64 {
+        if self.cfg.estimate_accel_noise {
+            self.noise_estimator.density()
+        } else {
+            self.cfg.noise.accel_density
+        }
     }
 
     /// Replaces the alignment `C_g^n` (a reload) and keeps the filter
@@ -419,11 +623,45 @@ impl Engine {
         self.cfg.c_g_n = c_g_n;
     }
 
-    /// Estimated accelerometer bias (b, m/s^2) and tilt error (E, N, rad).
-    pub fn error_estimates(&self) -> Option<(Vector3<f64>, nalgebra::Vector2<f64>)> {
-        self.solution
-            .as_ref()
-            .map(|s| (s.filter.bias, s.filter.tilt))
+    /// Estimated accelerometer bias (b, m/s^2) and attitude error (E, N,
+    /// U, rad).
+    pub fn error_estimates(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        self.solution.as_ref().map(|s| (s.filter.bias, s.filter.psi))
+    }
+
+    /// What the filter has found about the installation (time offset,
+    /// heading error, tilt, bias, accelerometer noise), once a fix has
+    /// started a solution; across a restart after an AHRS gap, what it
+    /// carries into the next one.
+    pub fn estimates(&self) -> Option<Estimates> {
+        match (&self.solution, &self.carried) {
+            (Some(s), _) => Some(Self::estimates_of(&s.filter, &self.noise_estimator)),
+            (None, Some(c)) => {
+                let mut f =
+                    ErrorStateFilter::new(self.cfg.noise, self.cfg.time_offset, Vector3::zeros());
+                c.restore(&mut f);
+                Some(Self::estimates_of(&f, &self.noise_estimator))
+            }
+            (None, None) => None,
+        }
+    }
+
+    fn estimates_of(f: &ErrorStateFilter, noise: &NoiseEstimator) -> Estimates {
+        let sd = |i: usize| f.cov[(i, i)].max(0.0).sqrt();
+        Estimates {
+            time_offset_s: f.tau,
+            time_offset_sigma_s: sd(TAU),
+            time_offset_estimated: f.time_offset.is_estimated(),
+            heading_error_rad: f.psi.z,
+            heading_sigma_rad: sd(HEADING),
+            tilt_rad: [f.psi.x, f.psi.y],
+            tilt_sigma_rad: [sd(PSI), sd(PSI + 1)],
+            bias_mps2: f.bias,
+            bias_sigma_mps2: Vector3::new(sd(B), sd(B + 1), sd(B + 2)),
+            accel_noise_density: f.accel_density,
+            accel_noise_configured: f.noise.accel_density,
+            accel_noise_probes: noise.finished(),
+        }
     }
 
     /// Covariance of the reflector position in n, m^2, at the last sample.
@@ -431,7 +669,7 @@ impl Engine {
         let s = self.solution.as_ref()?;
         let cur = self.cur?;
         let lever = s.filter.corrected(&cur.c_b_g) * self.cfg.lever_arm_b;
-        let cols = ErrorStateFilter::lever_tilt_columns(&self.cfg.c_g_n, &lever);
+        let cols = ErrorStateFilter::lever_columns(&self.cfg.c_g_n, &lever);
         Some(s.filter.reflector_cov(&cols))
     }
 
@@ -573,19 +811,14 @@ impl Engine {
         extra_var: f64,
     ) {
         let var = self.fix_variance(&z) + Vector3::repeat(extra_var);
-        let mut filter = ErrorStateFilter::new(self.cfg.noise, var);
+        let mut filter = ErrorStateFilter::new(self.cfg.noise, self.cfg.time_offset, var);
         if let Some(e) = self.carried.take() {
-            filter.bias = e.bias;
-            filter.tilt = e.tilt;
-            filter
-                .cov
-                .fixed_view_mut::<3, 3>(B, B)
-                .copy_from(&e.cov_bias);
-            filter
-                .cov
-                .fixed_view_mut::<2, 2>(PSI, PSI)
-                .copy_from(&e.cov_tilt);
+            e.restore(&mut filter);
+        } else {
+            filter.accel_density = self.accel_density();
         }
+        self.noise_estimator.drop_probes();
+        self.candidates.clear();
         let p_n = z - self.cfg.c_g_n * lever_g;
         self.solution = Some(Solution {
             t: t_state,
@@ -595,6 +828,7 @@ impl Engine {
                 v_g: Vector3::zeros(),
             },
             filter,
+            v_ref_g: Vector3::zeros(),
         });
         self.stats.fixes_accepted += 1;
         self.last_fix = Some(LastFix {
@@ -645,12 +879,13 @@ impl Engine {
         };
         Interval {
             t_k: cur.t,
-            t_next: next.t,
             h,
             force,
             lever_k: cur.c_b_g * self.cfg.lever_arm_b,
             lever_next: next.c_b_g * self.cfg.lever_arm_b,
             c_b_n_next: self.cfg.c_g_n * c_next,
+            c_b_g_next: next.c_b_g,
+            f_b_next: next.f_b,
             extra_velocity_var: if gap {
                 (AHRS_GAP_ACCEL_SIGMA * h).powi(2)
             } else {
@@ -697,16 +932,17 @@ impl Engine {
                         self.initialise(t_state, r.t, z, lever, extra);
                         iv = self.build_interval(&cur, &next);
                     } else {
-                        self.advance_to(r.t, &iv);
+                        self.advance_to(r.t, &iv, true);
                         if self.apply_fix(r.t, z, &iv) {
-                            // Bias and tilt changed: rebuild the force.
+                            // Bias and attitude error changed: rebuild the force.
                             iv = self.build_interval(&cur, &next);
                         }
                     }
                 }
             }
         }
-        self.advance_to(next.t, &iv);
+        self.advance_to(next.t, &iv, false);
+        self.noise_estimator.advance(iv.h);
         // The covariance can only turn non-finite in an update (apply_fix
         // checks it there); the navigation state is checked every sample.
         if self.solution.as_ref().is_some_and(|s| !s.nav_is_sane()) {
@@ -727,12 +963,7 @@ impl Engine {
             return;
         };
         let f = &old.filter;
-        self.carried = Some(SensorErrors {
-            bias: f.bias,
-            tilt: f.tilt,
-            cov_bias: f.cov.fixed_view::<3, 3>(B, B).into_owned(),
-            cov_tilt: f.cov.fixed_view::<2, 2>(PSI, PSI).into_owned(),
-        });
+        self.carried = Some(SensorErrors::of(f));
         let before =
             old.nav.p_n + self.cfg.c_g_n * f.correct_vector(&(cur.c_b_g * self.cfg.lever_arm_b));
         let lever_next = f.correct_vector(&(next.c_b_g * self.cfg.lever_arm_b));
@@ -766,11 +997,12 @@ impl Engine {
                             + (AHRS_GAP_ACCEL_SIGMA * dt).powi(2)
                             + lever_rate * lever_rate;
                         sol.nav.v_g = self.cfg.c_g_n.transpose() * v_n;
+                        sol.v_ref_g = sol.nav.v_g;
                         // The state is at the sample time, the fix `age`
                         // before it.
                         sol.nav.p_n += v_n * age;
                         for i in 0..3 {
-                            for j in 0..11 {
+                            for j in 0..N {
                                 sol.filter.cov[(V + i, j)] = 0.0;
                                 sol.filter.cov[(j, V + i)] = 0.0;
                             }
@@ -798,8 +1030,10 @@ impl Engine {
         }
     }
 
-    /// Moves the solution from its time to `t` within the interval.
-    fn advance_to(&mut self, t: Timestamp, iv: &Interval) {
+    /// Moves the solution from its time to `t` within the interval; the
+    /// covariance follows when `with_covariance` (a fix is to be weighed
+    /// there) or when it is [`COVARIANCE_STEP_S`] behind.
+    fn advance_to(&mut self, t: Timestamp, iv: &Interval, with_covariance: bool) {
         let cfg = &self.cfg;
         let Some(s) = self.solution.as_mut() else {
             return;
@@ -809,45 +1043,76 @@ impl Engine {
         }
         let tau0 = s.t.secs_since(iv.t_k);
         let d = t.secs_since(s.t);
+        let v_before = s.nav.v_g;
         advance(&cfg.earth, &cfg.c_g_n, &mut s.nav, &iv.force, tau0, d);
+        s.v_ref_g += s.nav.v_g - v_before;
         s.t = t;
-        // The covariance moves once per AHRS interval, straight to its end:
-        // a fix inside the interval then sees the process noise of at most
-        // one interval (5 ms) early, which is far below its own effect, and
-        // the per-sample cost stays one propagation.
-        if s.cov_t < iv.t_next {
-            let tau_c = s.cov_t.secs_since(iv.t_k).max(0.0);
-            let dc = iv.t_next.secs_since(s.cov_t);
-            let f_mid = iv.force.at(tau_c + 0.5 * dc);
-            s.filter
-                .propagate(dc, &iv.c_b_n_next, &cfg.c_g_n, &f_mid, iv.h);
-            s.cov_t = iv.t_next;
+        // The covariance moves in steps of its own: to each fix (weighed
+        // with the covariance of its own instant) and otherwise every
+        // COVARIANCE_STEP_S, over however many AHRS intervals that spans,
+        // with the attitude and force of its end. Over 10 ms the transition
+        // of an AGV's covariance hardly changes, and this keeps a 200 Hz
+        // AHRS with 100 Hz fixes at one propagation per fix, not three.
+        let dc = t.secs_since(s.cov_t);
+        if dc > 0.0 && (with_covariance || dc >= COVARIANCE_STEP_S) {
+            let f_g = iv.force.at(t.secs_since(iv.t_k));
+            s.filter.propagate(dc, &iv.c_b_n_next, &cfg.c_g_n, &f_g, iv.h);
+            s.cov_t = t;
         }
     }
 
     /// Gates and applies one fix at the solution's time; returns whether
-    /// the state changed.
+    /// the interval's force must be rebuilt: the bias and attitude-error
+    /// estimates moved enough to matter over the rest of the interval, or
+    /// the solution was re-initialised.
     fn apply_fix(&mut self, t: Timestamp, z: Vector3<f64>, iv: &Interval) -> bool {
         let lever_meas = iv.lever_at(t);
-        let lever_g = match self.solution.as_ref() {
-            Some(s) => s.filter.correct_vector(&lever_meas),
-            None => lever_meas,
-        };
         let r = self.fix_variance(&z);
         let c_g_n = self.cfg.c_g_n;
-        let cols = ErrorStateFilter::lever_tilt_columns(&c_g_n, &lever_g);
+        let gate2 = self.cfg.gate * self.cfg.gate;
         let occluded = match self.last_fix {
             Some(f) => self.lost_since_fix || t.nanos() - f.t.nanos() > self.cfg.tracker_timeout_ns,
             None => true,
         };
+        let lever_rate_n = c_g_n * self.lever_rate_g;
+        let earth = self.cfg.earth;
         let Some(s) = self.solution.as_mut() else {
             return false;
         };
-        let predicted = s.nav.p_n + c_g_n * lever_g;
+        let lever_g = s.filter.correct_vector(&lever_meas);
+        let cols = ErrorStateFilter::lever_columns(&c_g_n, &lever_g);
+        // The reflector's velocity and acceleration at the fix: the fix
+        // saw the reflector `tau` before its time stamp.
+        let tau_in = t.secs_since(iv.t_k);
+        let v_r = c_g_n * s.nav.v_g + lever_rate_n;
+        let since_fix = self.last_fix.map_or(0.0, |f| t.secs_since(f.t).max(0.0));
+        let w = (since_fix / OFFSET_VELOCITY_TIME_S).min(1.0);
+        s.v_ref_g += (s.nav.v_g - s.v_ref_g) * w;
+        let a_r = c_g_n * (iv.force.at(tau_in) + earth.kinematic_acceleration(&s.nav.v_g));
+        // The offset's column is taken at the accelerometer centre's
+        // velocity alone: the lever arm's rate comes from differences of
+        // measured attitudes, which hold the AHRS's own attitude-error
+        // changes, and those are what this fix's residual holds too. A
+        // column and a residual that share an error make the offset learn
+        // it as signal (a millisecond after a minute, always the same
+        // way); without it the column is a few per cent off in turns, which
+        // slows the offset down but does not move where it settles (the
+        // prediction itself carries the full reflector velocity).
+        let v_ref = c_g_n * s.v_ref_g;
+        let shift = |tau: f64| -v_r * tau + a_r * (0.5 * tau * tau);
+        let tau = s.filter.tau;
+        let predicted = s.nav.p_n + c_g_n * lever_g + shift(tau);
+        let model = FixModel {
+            lever_cols: cols,
+            h_v: -tau,
+            h_tau: -v_ref + a_r * tau,
+            observe_tau: offset_is_observable(&s.filter, &v_r),
+        };
         let residual = z - predicted;
-        let inn = s.filter.innovation(residual, &r, &cols);
+        let inn = s.filter.innovation(residual, &r, &model);
         let reinit = self.needs_reinit || inn.is_none();
-        let accepted = !reinit && inn.is_some_and(|(i, _)| i.d2 <= self.cfg.gate * self.cfg.gate);
+        let accepted = !reinit && inn.is_some_and(|w| w.innovation.d2 <= gate2);
+        let mut run = None;
         if !accepted && !reinit {
             self.stats.fixes_rejected += 1;
             let (start, count) = match self.reject_streak {
@@ -855,25 +1120,73 @@ impl Engine {
                 None => (t, 1),
             };
             self.reject_streak = Some((start, count));
+            self.candidates.push(Candidate {
+                t,
+                residual,
+                var: r,
+            });
+            run = self.candidates.agreeing(gate2);
             let persistent = count >= REJECT_RESET_MIN_FIXES
                 && t.nanos() - start.nanos() >= self.cfg.reject_reset_ns;
-            if !persistent {
+            if run.is_none() && !persistent {
                 return false;
             }
         }
+        let speed = s.nav.v_g.norm();
+        let mut rebuild = true;
         if accepted {
-            let (i, s_inv) = inn.expect("accepted implies an innovation");
-            self.stats.innovations.record(i.d2);
-            let dx = s.filter.update(residual, &s_inv, &r, &cols);
-            s.nav.p_n += dx.fixed_rows::<3>(0);
-            s.nav.v_g += c_g_n.transpose() * dx.fixed_rows::<3>(V);
+            let weighed = inn.expect("accepted implies an innovation");
+            self.stats.innovations.record(weighed.innovation.d2);
+            if self.cfg.estimate_accel_noise {
+                // Virtual occlusions whose horizon has come end at this
+                // fix, measured against the prediction before its update.
+                let claimed = r + v_r.component_mul(&v_r) * s.filter.cov[(TAU, TAU)];
+                let moving = speed >= MOVING_SPEED_MPS;
+                if self.noise_estimator.on_fix(t, &residual, &claimed, moving) > 0 {
+                    s.filter.accel_density = self.noise_estimator.density();
+                }
+            }
+            let dx = s.filter.update(&weighed);
+            let (dp, dv) = (dx.fixed_rows::<3>(0).into_owned(), dx.fixed_rows::<3>(V).into_owned());
+            s.nav.p_n += dp;
+            s.nav.v_g += c_g_n.transpose() * dv;
+            self.noise_estimator.on_correction(&dp, &dv);
+            self.noise_estimator.refresh(
+                &c_g_n,
+                &iv.c_b_g_next,
+                &iv.f_b_next,
+                &s.filter.bias,
+                &s.filter.psi,
+            );
+            // The force over the rest of the interval (at most one AHRS
+            // period) changes by the bias change plus the attitude-error
+            // change times the force; below 10 ug that moves the position
+            // by less than 2e-9 m, not worth rebuilding the interval for.
+            let moved = dx.fixed_rows::<3>(B).norm()
+                + dx.fixed_rows::<3>(PSI).norm() * a_r.norm().max(STANDARD_GRAVITY_MPS2);
+            rebuild = moved > FORCE_REBUILD_MPS2;
         } else {
-            // Re-initialise the position from the fix: after an invalid
-            // period, or after rejections that lasted too long to be outliers.
+            // Re-initialise from the fix (moved to its time stamp's instant
+            // by the time offset): after an invalid period, after
+            // rejections that lasted too long to be outliers, or after a
+            // run of fixes that agree with each other and not with the
+            // prediction. The sensor-error estimates are kept.
             self.stats.resets += 1;
-            s.filter.reset_position(r);
-            s.nav.p_n = z - c_g_n * lever_g;
+            let z_at_t = z - shift(s.filter.tau);
+            match run {
+                Some((slope, slope_var)) => {
+                    // The residuals' slope is the velocity error.
+                    self.stats.run_resets += 1;
+                    s.filter.reset_position_velocity(r, slope_var);
+                    s.nav.v_g += c_g_n.transpose() * slope;
+                }
+                None => s.filter.reset_position(r),
+            }
+            s.nav.p_n = z_at_t - c_g_n * lever_g;
+            s.v_ref_g = s.nav.v_g;
+            self.noise_estimator.drop_probes();
         }
+        self.candidates.clear();
         if !s.is_healthy() {
             // Never let a numerical accident poison the output: forget the
             // solution; the next fix starts over.
@@ -882,10 +1195,22 @@ impl Engine {
             self.stats.resets += 1;
             return true;
         }
-        // The tilt estimate moved: the lever arm in g moves with it.
+        // The attitude-error estimate moved: the lever arm in g moves with
+        // it; so does the time offset that carries the fix to its stamp.
         let lever_g = s.filter.correct_vector(&lever_meas);
         let post = s.nav.p_n + c_g_n * lever_g;
-        let post_cov = s.filter.reflector_cov(&cols);
+        let post_var = s.filter.reflector_var(&cols);
+        let v_r = c_g_n * s.nav.v_g + lever_rate_n;
+        let tau = s.filter.tau;
+        let z_at_t = z + v_r * tau - a_r * (0.5 * tau * tau);
+        let fix_var = r + v_r.component_mul(&v_r) * s.filter.cov[(TAU, TAU)];
+        if accepted
+            && self.cfg.estimate_accel_noise
+            && self.noise_estimator.wants_start(t, speed)
+        {
+            let start = probe_start(t, &s.filter, &cols, &iv.c_b_n_next, &c_g_n, &iv.force.at(tau_in));
+            self.noise_estimator.start(start);
+        }
         self.stats.fixes_accepted += 1;
         if occluded || !accepted {
             self.stats.reacquisitions += 1;
@@ -894,14 +1219,14 @@ impl Engine {
         }
         self.last_fix = Some(LastFix {
             t,
-            offset: z - post,
-            post_var: post_cov.diagonal(),
-            fix_var: r,
+            offset: z_at_t - post,
+            post_var,
+            fix_var,
         });
         self.lost_since_fix = false;
         self.reject_streak = None;
         self.needs_reinit = false;
-        true
+        rebuild
     }
 
     fn output(&mut self, node: Node) -> FusedState {
@@ -925,12 +1250,12 @@ impl Engine {
         }
         let c_b_g = s.filter.corrected(&node.c_b_g);
         let lever_g = c_b_g * self.cfg.lever_arm_b;
-        let cols = ErrorStateFilter::lever_tilt_columns(&self.cfg.c_g_n, &lever_g);
+        let cols = ErrorStateFilter::lever_columns(&self.cfg.c_g_n, &lever_g);
         let reflector = s.nav.p_n + self.cfg.c_g_n * lever_g;
         let mut velocity = self.cfg.c_g_n * s.nav.v_g;
         // The reflector moves relative to the accelerometer as the body turns.
         velocity += self.cfg.c_g_n * self.lever_rate_g;
-        let var = s.filter.reflector_cov(&cols).diagonal();
+        let var = s.filter.reflector_var(&cols);
         let fresh = !self.lost_since_fix && age <= self.cfg.tracker_timeout_ns;
         let (mode, position, var) = if fresh {
             let grown = (var - fix.post_var).map(|x| x.max(0.0));
@@ -948,6 +1273,44 @@ impl Engine {
             since_fix_ns: Some(age),
             reacquired_jump_m: self.jump,
         }
+    }
+}
+
+/// The time offset shows in a fix as the reflector's velocity times the
+/// offset; a fix may move it only while that velocity is known to a small
+/// fraction of itself (the vehicle moves and the velocity has converged).
+fn offset_is_observable(f: &ErrorStateFilter, v_r: &Vector3<f64>) -> bool {
+    let speed = v_r.norm();
+    let var_v = f.cov[(V, V)] + f.cov[(V + 1, V + 1)] + f.cov[(V + 2, V + 2)];
+    speed >= OFFSET_MIN_SPEED_MPS && var_v <= (OFFSET_MAX_VELOCITY_FRACTION * speed).powi(2)
+}
+
+/// What a virtual occlusion starting at a fix takes of the filter
+/// (`core::noise_estimate`): its estimates, and the covariance of the
+/// reflector position, the velocity and the acceleration error in n.
+fn probe_start(
+    t: Timestamp,
+    f: &ErrorStateFilter,
+    lever_cols: &Matrix3<f64>,
+    c_b_n: &Matrix3<f64>,
+    c_g_n: &Matrix3<f64>,
+    f_g: &Vector3<f64>,
+) -> ProbeStart {
+    let mut m = nalgebra::SMatrix::<f64, 9, N>::zeros();
+    m.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&Matrix3::identity());
+    m.fixed_view_mut::<3, 3>(0, PSI).copy_from(lever_cols);
+    m.fixed_view_mut::<3, 3>(3, V)
+        .copy_from(&Matrix3::identity());
+    // The acceleration error per unit of bias and attitude error: the
+    // velocity block of the transition over one second.
+    m.fixed_view_mut::<3, 6>(6, B)
+        .copy_from(&f.transition_block(1.0, c_b_n, c_g_n, f_g));
+    ProbeStart {
+        t,
+        bias: f.bias,
+        psi: f.psi,
+        sigma: m * f.cov * m.transpose(),
     }
 }
 
@@ -974,8 +1337,12 @@ pub(crate) mod tests {
                 bias_walk: 1e-4,
                 tilt_sigma: 5e-4,
                 tilt_time: 60.0,
+                heading_sigma: 1e-3,
+                heading_time: 30.0,
                 velocity_initial: 5.0,
             },
+            time_offset: TimeOffsetModel::frozen(0.0),
+            estimate_accel_noise: false,
         }
     }
 

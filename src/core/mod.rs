@@ -7,5 +7,6 @@ pub mod earth;
 pub mod engine;
 pub mod filter;
 pub mod mechanization;
+pub mod noise_estimate;
 pub mod rewind;
 pub mod time;

@@ -446,8 +446,11 @@ mod tests {
             s.position,
             u.position
         );
+        // (To 1e-8 rather than exactly: the covariance stays in n across
+        // the reload, so the attitude-error estimate of the next fixes
+        // differs by a few 1e-10 rad between the two runs.)
         assert!(
-            (s.c_b_n - turn * u.c_b_n).norm() < 1e-9,
+            (s.c_b_n - turn * u.c_b_n).norm() < 1e-8,
             "{}",
             s.c_b_n - turn * u.c_b_n
         );

@@ -53,6 +53,12 @@ pub struct SensorSpec {
     /// Tilt error about east and north: first-order Gauss-Markov, deg and s.
     pub tilt_wander_deg: f64,
     pub tilt_wander_time_s: f64,
+    /// What the config states about the heading's stability: the AHRS
+    /// heading error's 1 sigma (deg; the config writes at least 0.01) and
+    /// correlation time, or `None` to leave the config's defaults. The
+    /// heading error itself is in [`Imperfections`].
+    pub heading_wander_deg: Option<f64>,
+    pub heading_wander_time_s: f64,
     pub tracker_rate_hz: f64,
     /// Offset of the tracker's sample times from the AHRS's, s.
     pub tracker_phase_s: f64,
@@ -76,6 +82,8 @@ impl SensorSpec {
             heading_noise_deg: 0.0,
             tilt_wander_deg: 0.0,
             tilt_wander_time_s: 60.0,
+            heading_wander_deg: Some(0.0),
+            heading_wander_time_s: 30.0,
             tracker_rate_hz: 100.0,
             tracker_phase_s: 0.0021,
             tracker_noise_um: 0.0,
@@ -121,13 +129,115 @@ pub struct Scenario {
     pub occlusions: Vec<Occlusion>,
     pub max_dead_reckoning_s: f64,
     pub tracker_timeout_ms: f64,
+    /// What the installation does that the config does not state.
+    pub imperfections: Imperfections,
+}
+
+/// What a real installation has and its config does not state: the
+/// simulated sensors do it, `Scenario::config_toml` says nothing of it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Imperfections {
+    /// A fix is stamped this long after the reflector was where it says
+    /// (the tracker's processing and network), s.
+    pub tracker_latency_s: f64,
+    /// An AHRS sample (attitude and specific force) is stamped this long
+    /// after it was true, s.
+    pub ahrs_latency_s: f64,
+    /// The AHRS attitude lags its specific force by this (the delay of
+    /// its orientation filter), s.
+    pub attitude_lag_s: f64,
+    /// AHRS heading error: a first-order Gauss-Markov wander (1 sigma,
+    /// deg; correlation time, s) plus steps (time s, deg).
+    pub heading_wander_deg: f64,
+    pub heading_wander_time_s: f64,
+    pub heading_steps: Vec<(f64, f64)>,
+    /// The accelerometer's white noise is this many times the density
+    /// the config states.
+    pub accel_noise_factor: f64,
+    /// Vibration: coloured acceleration noise in b, first-order
+    /// Gauss-Markov, rms per axis (mg) and correlation time (s).
+    pub vibration_mg: f64,
+    pub vibration_time_s: f64,
+    /// Accelerometer scale-factor errors (1 sigma per axis, fraction) and
+    /// axis misalignments (1 sigma per pair, deg), drawn once per run.
+    pub accel_scale_error: f64,
+    pub accel_axis_error_deg: f64,
+}
+
+impl Imperfections {
+    /// An installation exactly as configured.
+    pub fn none() -> Self {
+        Self {
+            tracker_latency_s: 0.0,
+            ahrs_latency_s: 0.0,
+            attitude_lag_s: 0.0,
+            heading_wander_deg: 0.0,
+            heading_wander_time_s: 30.0,
+            heading_steps: Vec::new(),
+            accel_noise_factor: 1.0,
+            vibration_mg: 0.0,
+            vibration_time_s: 0.005,
+            accel_scale_error: 0.0,
+            accel_axis_error_deg: 0.0,
+        }
+    }
+
+    /// What the `installation` scenario has: 8 ms of tracker latency, a
+    /// heading that wanders 1 deg (30 s) with two 2 deg steps, vibration
+    /// of 10 mg rms at 5 ms (about 5 times the stated noise density below
+    /// a few hertz), 0.4 % scale and 0.15 deg axis errors.
+    pub fn installation() -> Self {
+        Self {
+            tracker_latency_s: 0.008,
+            heading_wander_deg: 1.0,
+            heading_steps: vec![(95.0, 2.0), (122.0, -2.0), (215.0, 2.0)],
+            vibration_mg: 10.0,
+            accel_scale_error: 0.004,
+            accel_axis_error_deg: 0.15,
+            ..Self::none()
+        }
+    }
+
+    /// The accelerometer's error matrix `I + S + M` drawn from `rng`.
+    fn accel_matrix(&self, rng: &mut Rng) -> Option<Matrix3<f64>> {
+        if self.accel_scale_error == 0.0 && self.accel_axis_error_deg == 0.0 {
+            return None;
+        }
+        let mut m = Matrix3::identity();
+        let axis = self.accel_axis_error_deg.to_radians();
+        for i in 0..3 {
+            for j in 0..3 {
+                m[(i, j)] += if i == j {
+                    self.accel_scale_error * rng.normal()
+                } else {
+                    axis * rng.normal()
+                };
+            }
+        }
+        Some(m)
+    }
+
+    /// The heading step in force at `t`, rad.
+    fn heading_step(&self, t: f64) -> f64 {
+        self.heading_steps
+            .iter()
+            .filter(|(ts, _)| t >= *ts)
+            .map(|(_, deg)| deg.to_radians())
+            .sum()
+    }
 }
 
 /// The scenario names `simulate --scenario` accepts, with a description.
-pub const SCENARIOS: [(&str, &str); 6] = [
+pub const SCENARIOS: [(&str, &str); 7] = [
     (
         "agv",
         "AGV at 1.5 m/s with stops, realistic sensors, occlusions of 0.5 to 8 s (330 s)",
+    ),
+    (
+        "installation",
+        "the agv scenario with what a real installation has and its config does not state: \
+         8 ms of tracker latency, a heading wandering 1 deg with 2 deg steps, vibration, \
+         accelerometer scale and axis errors (330 s)",
     ),
     (
         "demo",
@@ -212,6 +322,7 @@ impl Scenario {
             occlusions: Vec::new(),
             max_dead_reckoning_s: 10.0,
             tracker_timeout_ms: 50.0,
+            imperfections: Imperfections::none(),
         };
         let s = match name {
             "agv" => {
@@ -257,6 +368,18 @@ impl Scenario {
                 },
                 ..base
             },
+            "installation" => {
+                let agv = Self::by_name("agv", seed)?;
+                Self {
+                    name: name.to_string(),
+                    sensors: SensorSpec {
+                        heading_wander_deg: None,
+                        ..agv.sensors
+                    },
+                    imperfections: Imperfections::installation(),
+                    ..agv
+                }
+            }
             "visible" => base,
             // At rest to 3 s, accelerating to 6 s, then moving; occluded
             // (beam break reported) 7.0-8.5 s, silent 11.0-11.6 s; one
@@ -382,12 +505,31 @@ impl Scenario {
         let mut tilt_rng = Rng::stream(self.seed, 5);
         let mut tracker_rng = Rng::stream(self.seed, 6);
         let mut bias_rng = Rng::stream(self.seed, 7);
+        // The imperfections draw from streams of their own, so that a
+        // scenario without them is exactly what it was before they existed.
+        let mut heading_rng = Rng::stream(self.seed, 8);
+        let mut vibration_rng = Rng::stream(self.seed, 9);
+        let mut scale_rng = Rng::stream(self.seed, 10);
         let bias_b = Vector3::new(bias_rng.normal(), bias_rng.normal(), bias_rng.normal())
             * (sp.accel_bias_mg * 1e-3 * G0);
+        let imp = &self.imperfections;
+        let accel_matrix = imp.accel_matrix(&mut scale_rng);
+        let heading_sigma = imp.heading_wander_deg.to_radians();
+        let mut heading_wander = heading_rng.normal() * heading_sigma;
+        let vibration_sigma = imp.vibration_mg * 1e-3 * G0;
+        let mut vibration = Vector3::new(
+            vibration_rng.normal(),
+            vibration_rng.normal(),
+            vibration_rng.normal(),
+        ) * vibration_sigma;
 
         let period = 1.0 / sp.ahrs_rate_hz;
         let n = (self.duration_s * sp.ahrs_rate_hz).floor() as usize;
-        let accel_sigma = sp.accel_noise_ug_per_rthz * 1e-6 * G0 * sp.ahrs_rate_hz.sqrt();
+        let accel_sigma = sp.accel_noise_ug_per_rthz
+            * imp.accel_noise_factor
+            * 1e-6
+            * G0
+            * sp.ahrs_rate_hz.sqrt();
         let tilt_sigma = sp.tilt_wander_deg.to_radians();
         let mut tilt = Vector3::new(
             tilt_rng.normal() * tilt_sigma,
@@ -397,6 +539,7 @@ impl Scenario {
         let mut ahrs = Vec::with_capacity(n);
         let mut truth = Vec::with_capacity(n);
         let mut tilt_errors = Vec::with_capacity(n);
+        let mut heading_errors = Vec::with_capacity(n);
         let mut last_t: Option<f64> = None;
         let mut last_ns = i64::MIN;
         for k in 0..n {
@@ -423,25 +566,66 @@ impl Scenario {
                 let q = tilt_sigma * (1.0 - decay * decay).sqrt();
                 tilt.x = tilt.x * decay + q * tilt_rng.normal();
                 tilt.y = tilt.y * decay + q * tilt_rng.normal();
+                if heading_sigma > 0.0 {
+                    let decay = (-(t - tp) / imp.heading_wander_time_s).exp();
+                    let q = heading_sigma * (1.0 - decay * decay).sqrt();
+                    heading_wander = heading_wander * decay + q * heading_rng.normal();
+                }
+                if vibration_sigma > 0.0 {
+                    let decay = (-(t - tp) / imp.vibration_time_s).exp();
+                    let q = vibration_sigma * (1.0 - decay * decay).sqrt();
+                    vibration = vibration * decay
+                        + Vector3::new(
+                            vibration_rng.normal(),
+                            vibration_rng.normal(),
+                            vibration_rng.normal(),
+                        ) * q;
+                }
             }
             last_t = Some(t);
             let tr = self.truth_at(t);
+            // What the AHRS measured: the truth when the sample was true
+            // (its latency), the attitude a little earlier (its lag).
+            let t_true = t - imp.ahrs_latency_s;
+            let (f_true, attitude_true) = if t_true == t && imp.attitude_lag_s == 0.0 {
+                (tr.f_b, tr.attitude)
+            } else {
+                let at = self.truth_at(t_true);
+                let lagged = self.truth_at(t_true - imp.attitude_lag_s).attitude;
+                // The force in b of the instant, seen through the lagged
+                // attitude's b: what a sensor whose orientation output is
+                // late reports against it.
+                (at.f_b, if imp.attitude_lag_s == 0.0 { at.attitude } else { lagged })
+            };
             // The AHRS reports C_meas = exp([psi x]) C_true, so that
-            // C_true = (I - [psi x]) C_meas to first order (filter.rs).
-            let c_meas = Rotation3::new(tilt).matrix() * tr.attitude.c_b_g();
+            // C_true = (I - [psi x]) C_meas to first order (filter.rs);
+            // psi's third component is the heading error.
+            let heading_error = heading_wander + imp.heading_step(t_true);
+            let psi = Vector3::new(tilt.x, tilt.y, heading_error);
+            let c_meas = Rotation3::new(psi).matrix() * attitude_true.c_b_g();
             let mut e = Euler::from_c_b_g(&c_meas);
             e.pitch += attitude_rng.normal() * sp.tilt_noise_deg.to_radians();
             e.roll += attitude_rng.normal() * sp.tilt_noise_deg.to_radians();
             e.heading += attitude_rng.normal() * sp.heading_noise_deg.to_radians();
             let noise = Vector3::new(accel_rng.normal(), accel_rng.normal(), accel_rng.normal())
                 * accel_sigma;
+            let sensed = match accel_matrix {
+                Some(m) => m * f_true,
+                None => f_true,
+            };
+            let f_b = if vibration_sigma > 0.0 {
+                sensed + bias_b + noise + vibration
+            } else {
+                sensed + bias_b + noise
+            };
             ahrs.push(AhrsSample {
                 t: Timestamp(ns),
                 attitude: e,
-                f_b: tr.f_b + bias_b + noise,
+                f_b,
             });
             truth.push(tr);
             tilt_errors.push([tilt.x, tilt.y]);
+            heading_errors.push(heading_error);
         }
 
         let mut tracker = Vec::new();
@@ -465,7 +649,8 @@ impl Scenario {
                 }
                 None => {}
             }
-            let tr = self.truth_at(t);
+            // The fix stamped `t` saw the reflector its latency earlier.
+            let tr = self.truth_at(t - imp.tracker_latency_s);
             let sigma =
                 (sp.tracker_noise_um + sp.tracker_noise_um_per_m * tr.reflector_n.norm()) * 1e-6;
             let mut z = tr.reflector_n
@@ -489,6 +674,7 @@ impl Scenario {
             tracker,
             truth,
             tilt_errors,
+            heading_errors,
             bias_b,
         }
     }
@@ -546,8 +732,20 @@ impl Scenario {
             sp.tilt_noise_deg.max(sp.heading_noise_deg).max(1e-4)
         );
         let _ = writeln!(s, "tilt_wander_deg = {:?}", sp.tilt_wander_deg.max(1e-4));
-        let _ = writeln!(s, "tilt_wander_time_s = {:?}\n", sp.tilt_wander_time_s);
+        let _ = writeln!(s, "tilt_wander_time_s = {:?}", sp.tilt_wander_time_s);
+        if let Some(h) = sp.heading_wander_deg {
+            let _ = writeln!(s, "heading_wander_deg = {:?}", h.max(0.01));
+            let _ = writeln!(s, "heading_wander_time_s = {:?}", sp.heading_wander_time_s);
+        }
+        s.push('\n');
         let _ = writeln!(s, "[tracker]\ntimeout_ms = {:?}", self.tracker_timeout_ms);
+        // The simulated fixes are stamped exactly when they were true: a
+        // config that says so. An installation's latency is one of the
+        // things its config does not state.
+        let imp = &self.imperfections;
+        if imp.tracker_latency_s == 0.0 && imp.ahrs_latency_s == 0.0 {
+            let _ = writeln!(s, "latency_sigma_ms = 0.0");
+        }
         s
     }
 }
@@ -577,5 +775,8 @@ pub struct Simulation {
     pub truth: Vec<Truth>,
     /// The AHRS tilt error (east, north), rad, at each AHRS sample.
     pub tilt_errors: Vec<[f64; 2]>,
+    /// The AHRS heading error, rad, at each AHRS sample (positive: the
+    /// AHRS's heading turned counter-clockwise about up).
+    pub heading_errors: Vec<f64>,
     pub bias_b: Vector3<f64>,
 }
