@@ -29,7 +29,7 @@ use toml::Spanned;
 use crate::core::conventions::{nearest_rotation, orthonormality_error};
 use crate::core::earth::Earth;
 use crate::core::engine::EngineConfig;
-use crate::core::filter::NoiseModel;
+use crate::core::filter::{NoiseModel, TimeOffsetModel};
 use crate::error::{InputError, Location};
 
 /// Standard gravity g0, m/s^2: the unit behind `ug` and `mg` in the noise
@@ -167,7 +167,6 @@ pub mod ranges {
     // Durations: at least 1 ms where zero would make no sense, at most an
     // hour or a day, so that every one converts to nanoseconds exactly.
     const SECONDS: Bounds = Bounds::closed(0.001, 3600.0, "s");
-    const DELAY_MS: Bounds = Bounds::closed(0.0, 10_000.0, "ms");
 
     pub const SITE_LATITUDE_DEG: KeyRange = key(
         "site.latitude_deg",
@@ -232,6 +231,16 @@ pub mod ranges {
         "a time",
         Bounds::closed(0.1, 1_000_000.0, "s"),
     );
+    pub const FUSION_HEADING_WANDER_DEG: KeyRange = key(
+        "fusion.heading_wander_deg",
+        "an angle",
+        Bounds::closed(0.000_001, 90.0, "deg"),
+    );
+    pub const FUSION_HEADING_WANDER_TIME_S: KeyRange = key(
+        "fusion.heading_wander_time_s",
+        "a time",
+        Bounds::closed(0.1, 1_000_000.0, "s"),
+    );
     pub const FUSION_INITIAL_VELOCITY_SIGMA_MPS: KeyRange = key(
         "fusion.initial_velocity_sigma_mps",
         "a speed",
@@ -248,13 +257,34 @@ pub mod ranges {
         "a time",
         Bounds::closed(1.0, 60_000.0, "ms"),
     );
-    pub const TRACKER_LATENCY_MS: KeyRange = key("tracker.latency_ms", "a delay", DELAY_MS);
+    /// The tracker's latency, its prior's uncertainty and the bound of
+    /// its estimate: at most a second (a latency of seconds is a fault,
+    /// not something to fuse through).
+    pub const TRACKER_LATENCY_MS: KeyRange = key(
+        "tracker.latency_ms",
+        "a delay",
+        Bounds::closed(0.0, 1000.0, "ms"),
+    );
+    pub const TRACKER_LATENCY_SIGMA_MS: KeyRange = key(
+        "tracker.latency_sigma_ms",
+        "an uncertainty",
+        Bounds::closed(0.0, 1000.0, "ms"),
+    );
+    pub const TRACKER_LATENCY_BOUND_MS: KeyRange = key(
+        "tracker.latency_bound_ms",
+        "a bound",
+        Bounds::closed(0.001, 1000.0, "ms"),
+    );
     pub const AHRS_BAUD: KeyRange = key(
         "ahrs.baud",
         "a baud rate",
         Bounds::closed(50.0, 12_000_000.0, ""),
     );
-    pub const AHRS_LATENCY_MS: KeyRange = key("ahrs.latency_ms", "a delay", DELAY_MS);
+    pub const AHRS_LATENCY_MS: KeyRange = key(
+        "ahrs.latency_ms",
+        "a delay",
+        Bounds::closed(0.0, 1000.0, "ms"),
+    );
     pub const OUTPUT_RATE_HZ: KeyRange = key(
         "output.rate_hz",
         "a rate",
@@ -319,11 +349,15 @@ pub mod ranges {
         FUSION_ACCEL_BIAS_WALK_UG_PER_RTS,
         FUSION_TILT_WANDER_DEG,
         FUSION_TILT_WANDER_TIME_S,
+        FUSION_HEADING_WANDER_DEG,
+        FUSION_HEADING_WANDER_TIME_S,
         FUSION_INITIAL_VELOCITY_SIGMA_MPS,
         FUSION_GATE_SIGMA,
         FUSION_REJECT_RESET_S,
         TRACKER_TIMEOUT_MS,
         TRACKER_LATENCY_MS,
+        TRACKER_LATENCY_SIGMA_MS,
+        TRACKER_LATENCY_BOUND_MS,
         AHRS_BAUD,
         AHRS_LATENCY_MS,
         OUTPUT_RATE_HZ,
@@ -444,6 +478,12 @@ pub struct FusionConfig {
     pub accel_bias_walk_ug_per_rts: f64,
     pub tilt_wander_deg: f64,
     pub tilt_wander_time_s: f64,
+    /// The AHRS heading error's 1 sigma (deg) and correlation time (s).
+    pub heading_wander_deg: f64,
+    pub heading_wander_time_s: f64,
+    /// Raise the accelerometer noise above `accel_noise_ug_per_rthz` to
+    /// what the vehicle shows (docs/fusion.md).
+    pub estimate_accel_noise: bool,
     pub initial_velocity_sigma_mps: f64,
     pub gate_sigma: f64,
     pub reject_reset_s: f64,
@@ -463,6 +503,9 @@ impl Default for FusionConfig {
             accel_bias_walk_ug_per_rts: 10.0,
             tilt_wander_deg: 0.03,
             tilt_wander_time_s: 60.0,
+            heading_wander_deg: 1.0,
+            heading_wander_time_s: 30.0,
+            estimate_accel_noise: true,
             initial_velocity_sigma_mps: 5.0,
             gate_sigma: 5.0,
             reject_reset_s: 0.5,
@@ -480,8 +523,15 @@ pub struct TrackerConfig {
     pub unit: LengthUnit,
     /// No fix for this long counts as an occlusion, ms.
     pub timeout_ms: f64,
-    /// Fixed delay from measurement to arrival, subtracted from its time, ms.
+    /// Delay from measurement to arrival subtracted from its time, ms: the
+    /// prior of the estimated one.
     pub latency_ms: f64,
+    /// 1 sigma of that prior, ms (0: known exactly, not estimated).
+    pub latency_sigma_ms: f64,
+    /// The estimate stays within `latency_ms` plus or minus this, ms.
+    pub latency_bound_ms: f64,
+    /// Estimate the latency (false: hold it at `latency_ms`).
+    pub estimate_latency: bool,
 }
 
 impl Default for TrackerConfig {
@@ -492,6 +542,9 @@ impl Default for TrackerConfig {
             unit: LengthUnit::Millimetre,
             timeout_ms: 50.0,
             latency_ms: 0.0,
+            latency_sigma_ms: 10.0,
+            latency_bound_ms: 50.0,
+            estimate_latency: true,
         }
     }
 }
@@ -1040,12 +1093,39 @@ impl Config {
                 bias_walk: f.accel_bias_walk_ug_per_rts * micro_g,
                 tilt_sigma: f.tilt_wander_deg.to_radians(),
                 tilt_time: f.tilt_wander_time_s,
+                heading_sigma: f.heading_wander_deg.to_radians(),
+                heading_time: f.heading_wander_time_s,
                 velocity_initial: f.initial_velocity_sigma_mps,
             },
+            time_offset: self.tracker.time_offset_model(0.0),
+            estimate_accel_noise: f.estimate_accel_noise,
         };
         (cfg, overflow)
     }
 }
+
+impl TrackerConfig {
+    /// The time offset the engine estimates, relative to time stamps that
+    /// already had `latency_ms` subtracted, starting from `initial_s`
+    /// (0 live; a recording's estimate in replay).
+    pub fn time_offset_model(&self, initial_s: f64) -> TimeOffsetModel {
+        let bound = self.latency_bound_ms * 1e-3;
+        if self.estimate_latency && self.latency_sigma_ms > 0.0 {
+            TimeOffsetModel {
+                initial: initial_s.clamp(-bound, bound),
+                sigma: self.latency_sigma_ms * 1e-3,
+                walk: LATENCY_WALK_S_PER_RTS,
+                bound,
+            }
+        } else {
+            TimeOffsetModel::frozen(initial_s.clamp(-bound, bound))
+        }
+    }
+}
+
+/// Random walk of the estimated tracker latency, s/sqrt(s): 1 us/sqrt(s)
+/// lets it follow a slow change (60 us an hour) without wandering on noise.
+pub const LATENCY_WALK_S_PER_RTS: f64 = 1e-6;
 
 /// The serde mirror of the file: what the user wrote, with its spans.
 mod raw {
@@ -1149,6 +1229,9 @@ mod raw {
         pub accel_bias_walk_ug_per_rts: Num,
         pub tilt_wander_deg: Num,
         pub tilt_wander_time_s: Num,
+        pub heading_wander_deg: Num,
+        pub heading_wander_time_s: Num,
+        pub estimate_accel_noise: Option<bool>,
         pub initial_velocity_sigma_mps: Num,
         pub gate_sigma: Num,
         pub reject_reset_s: Num,
@@ -1162,6 +1245,9 @@ mod raw {
         pub unit: Str,
         pub timeout_ms: Num,
         pub latency_ms: Num,
+        pub latency_sigma_ms: Num,
+        pub latency_bound_ms: Num,
+        pub estimate_latency: Option<bool>,
     }
 
     #[derive(Debug, Default, Deserialize)]
@@ -1499,6 +1585,17 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
             &ranges::FUSION_TILT_WANDER_TIME_S,
             d.tilt_wander_time_s,
         ),
+        heading_wander_deg: c.real(
+            &f.heading_wander_deg,
+            &ranges::FUSION_HEADING_WANDER_DEG,
+            d.heading_wander_deg,
+        ),
+        heading_wander_time_s: c.real(
+            &f.heading_wander_time_s,
+            &ranges::FUSION_HEADING_WANDER_TIME_S,
+            d.heading_wander_time_s,
+        ),
+        estimate_accel_noise: f.estimate_accel_noise.unwrap_or(d.estimate_accel_noise),
         initial_velocity_sigma_mps: c.real(
             &f.initial_velocity_sigma_mps,
             &ranges::FUSION_INITIAL_VELOCITY_SIGMA_MPS,
@@ -1553,6 +1650,17 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
         unit,
         timeout_ms: c.real(&t.timeout_ms, &ranges::TRACKER_TIMEOUT_MS, d.timeout_ms),
         latency_ms: c.real(&t.latency_ms, &ranges::TRACKER_LATENCY_MS, d.latency_ms),
+        latency_sigma_ms: c.real(
+            &t.latency_sigma_ms,
+            &ranges::TRACKER_LATENCY_SIGMA_MS,
+            d.latency_sigma_ms,
+        ),
+        latency_bound_ms: c.real(
+            &t.latency_bound_ms,
+            &ranges::TRACKER_LATENCY_BOUND_MS,
+            d.latency_bound_ms,
+        ),
+        estimate_latency: t.estimate_latency.unwrap_or(d.estimate_latency),
     };
 
     // [ahrs]
