@@ -29,7 +29,8 @@ use toml::Spanned;
 use crate::core::conventions::{nearest_rotation, orthonormality_error};
 use crate::core::earth::Earth;
 use crate::core::engine::EngineConfig;
-use crate::core::filter::{NoiseModel, TimeOffsetModel};
+use crate::core::filter::NoiseModel;
+use crate::core::time_offset::TimeOffsetModel;
 use crate::error::{InputError, Location};
 
 /// Standard gravity g0, m/s^2: the unit behind `ug` and `mg` in the noise
@@ -231,10 +232,12 @@ pub mod ranges {
         "a time",
         Bounds::closed(0.1, 1_000_000.0, "s"),
     );
+    /// At most 10 deg, as the tilt's: the filter's attitude error is a
+    /// small angle.
     pub const FUSION_HEADING_WANDER_DEG: KeyRange = key(
         "fusion.heading_wander_deg",
         "an angle",
-        Bounds::closed(0.000_001, 90.0, "deg"),
+        Bounds::closed(0.000_001, 10.0, "deg"),
     );
     pub const FUSION_HEADING_WANDER_TIME_S: KeyRange = key(
         "fusion.heading_wander_time_s",
@@ -318,6 +321,11 @@ pub mod ranges {
         key("simulator.ahrs_rate_hz", "a rate", SIMULATOR_RATE);
     pub const SIMULATOR_TRACKER_RATE_HZ: KeyRange =
         key("simulator.tracker_rate_hz", "a rate", SIMULATOR_RATE);
+    pub const SIMULATOR_TRACKER_LATENCY_MS: KeyRange = key(
+        "simulator.tracker_latency_ms",
+        "a delay",
+        Bounds::closed(0.0, 100.0, "ms"),
+    );
     pub const MQTT_RATE_HZ: KeyRange =
         key("mqtt.rate_hz", "a rate", Bounds::closed(0.1, 100.0, "Hz"));
     /// `x_m` and `y_m` of `map_transform`.
@@ -368,6 +376,7 @@ pub mod ranges {
         SIMULATOR_SEED,
         SIMULATOR_AHRS_RATE_HZ,
         SIMULATOR_TRACKER_RATE_HZ,
+        SIMULATOR_TRACKER_LATENCY_MS,
         MQTT_RATE_HZ,
         MQTT_MAP_TRANSFORM_XY,
         MQTT_MAP_TRANSFORM_THETA,
@@ -651,6 +660,9 @@ pub struct SimulatorConfig {
     pub ahrs_rate_hz: Option<f64>,
     /// Overrides the scenario's tracker rate, Hz.
     pub tracker_rate_hz: Option<f64>,
+    /// Makes the simulated tracker's fixes this late, ms: a latency the
+    /// rest of the config does not state (`docs/fusion.md`, "Time offset").
+    pub tracker_latency_ms: f64,
     /// Start the scenario again when it ends (default true).
     pub looping: bool,
 }
@@ -662,6 +674,7 @@ impl Default for SimulatorConfig {
             seed: 1,
             ahrs_rate_hz: None,
             tracker_rate_hz: None,
+            tracker_latency_ms: 0.0,
             looping: true,
         }
     }
@@ -1188,6 +1201,7 @@ mod raw {
         pub seed: Option<Spanned<i64>>,
         pub ahrs_rate_hz: Num,
         pub tracker_rate_hz: Num,
+        pub tracker_latency_ms: Num,
         #[serde(rename = "loop")]
         pub looping: Option<bool>,
     }
@@ -1876,6 +1890,11 @@ fn validate(raw: raw::Config, text: &str, path: &Path) -> Result<Config, Vec<Inp
                 .tracker_rate_hz
                 .as_ref()
                 .map(|v| c.in_range(v, &ranges::SIMULATOR_TRACKER_RATE_HZ)),
+            tracker_latency_ms: c.real(
+                &sim.tracker_latency_ms,
+                &ranges::SIMULATOR_TRACKER_LATENCY_MS,
+                d.tracker_latency_ms,
+            ),
             looping: sim.looping.unwrap_or(d.looping),
         }
     });
@@ -2847,6 +2866,7 @@ mod tests {
                 seed: 7,
                 ahrs_rate_hz: Some(400.0),
                 tracker_rate_hz: None,
+                tracker_latency_ms: 0.0,
                 looping: false,
             }
         );

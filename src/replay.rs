@@ -3,8 +3,8 @@
 //! depends on the input files and the config only.
 
 use crate::core::engine::{
-    Engine, EngineConfig, EngineStats, FusedState, MAX_FIX_RANGE_M, MAX_SPECIFIC_FORCE, Mode,
-    Refused,
+    Engine, EngineConfig, EngineStats, Estimates, FusedState, MAX_FIX_RANGE_M, MAX_SPECIFIC_FORCE,
+    Mode, Refused,
 };
 use crate::core::time::Timestamp;
 use crate::error::{CliError, InputError, Location};
@@ -36,6 +36,11 @@ pub struct ReplaySummary {
     /// Rows the engine refused that were skipped (`--skip-bad-rows`).
     pub skipped: RefusedRows,
     pub truth: Option<TruthComparison>,
+    /// What the filter found about the installation, at the end.
+    pub estimates: Option<Estimates>,
+    /// Where the time offset started: its value and 1 sigma, s, and the
+    /// T.csv line it was read from (none: the config).
+    pub offset_start: Option<(f64, f64, Option<usize>)>,
     dr_start: Option<Timestamp>,
     last_state: Option<(Mode, f64)>,
 }
@@ -148,8 +153,13 @@ impl fmt::Display for ReplaySummary {
         )?;
         writeln!(
             f,
-            "fixes: {} accepted, {} rejected by the gate, {} lost reports, {} late; {} position resets",
-            e.fixes_accepted, e.fixes_rejected, e.lost_reports, e.reports_late, e.resets
+            "fixes: {} accepted, {} rejected by the gate, {} lost reports, {} late; {} position resets ({} from agreeing fixes)",
+            e.fixes_accepted,
+            e.fixes_rejected,
+            e.lost_reports,
+            e.reports_late,
+            e.resets,
+            e.run_resets
         )?;
         if !self.jumps_m.is_empty() {
             writeln!(
@@ -174,6 +184,9 @@ impl fmt::Display for ReplaySummary {
                 "input: {} AHRS samples refused, {} AHRS gaps over 0.1 s, {} reports refused, {} overflowed",
                 e.ahrs_rejected, e.ahrs_gaps, e.reports_rejected, e.reports_overflowed
             )?;
+        }
+        if let Some(x) = &self.estimates {
+            write_estimates(f, x, self.offset_start)?;
         }
         if self.skipped.total() > 0 {
             writeln!(f, "skipped rows (--skip-bad-rows): {}", self.skipped)?;
@@ -204,6 +217,63 @@ impl fmt::Display for ReplaySummary {
         }
         Ok(())
     }
+}
+
+/// The estimates lines of the summary.
+fn write_estimates(
+    f: &mut fmt::Formatter<'_>,
+    x: &Estimates,
+    start: Option<(f64, f64, Option<usize>)>,
+) -> fmt::Result {
+    let deg = f64::to_degrees;
+    let micro_g = 1e-6 * crate::config::STANDARD_GRAVITY;
+    if x.time_offset_estimated {
+        write!(
+            f,
+            "tracker time offset: {:+.3} ms (1 sigma {:.3} ms) after T.csv's times",
+            x.time_offset_s * 1e3,
+            x.time_offset_sigma_s * 1e3
+        )?;
+    } else {
+        write!(
+            f,
+            "tracker time offset: {:+.3} ms after T.csv's times, held (not estimated)",
+            x.time_offset_s * 1e3
+        )?;
+    }
+    match start {
+        Some((o, s, Some(line))) => writeln!(
+            f,
+            "; started from {:+.3} ms +-{:.3} ms (T.csv line {line})",
+            o * 1e3,
+            s * 1e3
+        )?,
+        Some((o, s, None)) => writeln!(
+            f,
+            "; started from {:+.3} ms +-{:.3} ms (the config)",
+            o * 1e3,
+            s * 1e3
+        )?,
+        None => writeln!(f)?,
+    }
+    writeln!(
+        f,
+        "AHRS heading error {:+.3} deg (1 sigma {:.3} deg), tilt east {:+.4} north {:+.4} deg, accelerometer bias x {:+.3} y {:+.3} z {:+.3} mg",
+        deg(x.heading_error_rad),
+        deg(x.heading_sigma_rad),
+        deg(x.tilt_rad[0]),
+        deg(x.tilt_rad[1]),
+        x.bias_mps2.x / micro_g * 1e-3,
+        x.bias_mps2.y / micro_g * 1e-3,
+        x.bias_mps2.z / micro_g * 1e-3,
+    )?;
+    writeln!(
+        f,
+        "accelerometer noise in use {:.0} ug/sqrt(Hz) (configured {:.0}; {} virtual occlusions)",
+        x.accel_noise_density / micro_g,
+        x.accel_noise_configured / micro_g,
+        x.accel_noise_probes
+    )
 }
 
 /// The engine for a replay, with a fresh summary.

@@ -99,6 +99,89 @@ fn tracker_mode_follows_truth_to_micrometres() {
     assert!(took < Duration::from_secs(1), "{took:?}");
 }
 
+/// A tracker whose fixes arrive 8 ms late with nothing in the config
+/// saying so: the status line shows the latency estimate settling, and the
+/// tracker-mode output is as close to truth as the same drive replayed.
+#[test]
+fn an_unstated_tracker_latency_is_found_live() {
+    let _one_at_a_time = support::daemon::exclusive();
+    let dir = support::scratch("live-latency");
+    let mut scenario = Scenario::by_name("installation", 4).unwrap();
+    scenario.imperfections = trackfuse::sim::scenario::Imperfections {
+        tracker_latency_s: 0.008,
+        ..trackfuse::sim::scenario::Imperfections::none()
+    };
+    scenario.duration_s = 42.0;
+    let devices = support::daemon::play_once(&dir, &scenario);
+    let listen = support::daemon::loopback_listen();
+    let config = config_for(&scenario, &devices, listen, "");
+    assert!(
+        !config.contains("latency_"),
+        "the config does not state it: {config}"
+    );
+    let daemon = Daemon::start(&dir, &config, listen);
+    let mut sub = daemon.subscribe();
+    let telegrams = collect(&mut sub, Duration::from_secs(40));
+    assert_sane(&telegrams, Duration::from_millis(500));
+    // The status lines' estimates: "latency 8.12 ms +-0.31 (settling)".
+    let estimates: Vec<(f64, f64)> = daemon
+        .log()
+        .iter()
+        .filter_map(|l| {
+            let rest = l.split("| latency ").nth(1)?;
+            let mut words = rest.split_whitespace();
+            let value: f64 = words.next()?.parse().ok()?;
+            let _ms = words.next()?;
+            let sigma: f64 = words.next()?.trim_start_matches("+-").parse().ok()?;
+            Some((value, sigma))
+        })
+        .collect();
+    assert!(estimates.len() > 20, "{:?}", daemon.log());
+    let (first, last) = (estimates[0], *estimates.last().unwrap());
+    println!(
+        "status line latency: first {:.2} ms +-{:.2}, last {:.2} ms +-{:.2} ({} lines)",
+        first.0,
+        first.1,
+        last.0,
+        last.1,
+        estimates.len()
+    );
+    assert!(last.1 < first.1 / 3.0, "{estimates:?}");
+    assert!((last.0 - 8.0).abs() < 3.0 * last.1 + 0.5, "{estimates:?}");
+    // Tracker mode against truth, live and replayed.
+    let index = SampleIndex::new(devices.played());
+    let live: Vec<f64> = telegrams
+        .iter()
+        .filter(|r| r.telegram.mode == Mode::Tracker && !r.telegram.flags.ahrs_stale)
+        .filter_map(|r| {
+            let p = index.at(r.telegram.time_unix_ns)?;
+            let truth = devices.truth_at_device_time(p.device_t_s)?;
+            (truth.t_s > 20.0).then(|| {
+                (nalgebra::Vector3::from(r.telegram.position_m) - truth.reflector_n).norm()
+            })
+        })
+        .collect();
+    let (offline, _, _) =
+        support::run_engine(support::engine_config(&scenario), devices.simulation());
+    let replayed: Vec<f64> = offline
+        .iter()
+        .zip(&devices.simulation().truth)
+        .filter(|(s, t)| s.mode == Mode::Tracker && t.t_s > 20.0 && t.t_s < 42.0)
+        .map(|(s, t)| (s.position - t.reflector_n).norm())
+        .collect();
+    let (m_live, m_replay) = (support::median(live.clone()), support::median(replayed));
+    println!(
+        "tracker mode after 20 s: live median {:.0} um ({} telegrams), replayed {:.0} um",
+        m_live * 1e6,
+        live.len(),
+        m_replay * 1e6
+    );
+    assert!(live.len() > 1000, "{}", live.len());
+    assert!(m_live < 1.5 * m_replay + 150e-6, "{m_live} vs {m_replay}");
+    let (status, _) = daemon.stop();
+    assert!(status.success(), "{status:?}");
+}
+
 #[test]
 fn under_systemd_the_log_has_journal_priorities_and_no_time_stamps() {
     let _one_at_a_time = support::daemon::exclusive();

@@ -721,6 +721,7 @@ fn the_config_sets_the_scenario_rates_and_loop() {
         seed: 5,
         ahrs_rate_hz: Some(50.0),
         tracker_rate_hz: Some(20.0),
+        tracker_latency_ms: 0.0,
         looping: false,
     };
     let dev = SimulatedDevices::from_config(&cfg, DeviceOptions::default()).unwrap();

@@ -1,6 +1,7 @@
 //! `trackfuse replay --config FILE --ahrs A.csv --tracker T.csv --output OUT.csv`.
 
 use crate::core::engine::Mode;
+use crate::core::filter::TimeOffsetModel;
 use crate::core::time::Timestamp;
 use crate::error::CliError;
 use crate::files::{AhrsReader, OutputWriter, TrackerReader, TruthReader, TruthRow};
@@ -13,7 +14,8 @@ use std::path::{Path, PathBuf};
 
 #[derive(Debug, clap::Args)]
 pub struct ReplayArgs {
-    /// The config (reads [site], [alignment], [fusion] and [tracker].timeout_ms).
+    /// The config (reads [site], [alignment], [fusion] and [tracker]'s
+    /// timeout and latency estimate keys).
     #[arg(long)]
     pub config: PathBuf,
     /// AHRS samples (A.csv).
@@ -119,7 +121,29 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
         .with_context(|| format!("cannot create {}", args.output.display()))?;
     let mut out = OutputWriter::new(out_file)
         .with_context(|| format!("cannot write {}", args.output.display()))?;
-    let (mut engine, mut summary) = engine_and_summary(config.engine_config(), truth.is_some());
+    // A recording says where the daemon's time offset started: a replay
+    // of it starts there too.
+    let recorded = crate::files::estimates::leading_offset(&args.tracker)
+        .map_err(|e| CliError::Input(vec![e]))?;
+    let mut engine_config = config.engine_config();
+    if let Some(r) = recorded {
+        let mut model = config.tracker.time_offset_model(r.offset_s);
+        if model.is_estimated() {
+            if r.sigma_s > 0.0 {
+                model.sigma = r.sigma_s;
+            } else {
+                model = TimeOffsetModel::frozen(model.initial);
+            }
+        }
+        engine_config.time_offset = model;
+    }
+    let offset_start = engine_config.time_offset;
+    let (mut engine, mut summary) = engine_and_summary(engine_config, truth.is_some());
+    summary.offset_start = Some((
+        offset_start.initial,
+        offset_start.sigma,
+        recorded.map(|r| r.line),
+    ));
     let expected = truth.as_ref().map_or(100_000, |t| t.rows.len());
     let mut plot = args
         .plot
@@ -171,6 +195,7 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
     out.finish()
         .with_context(|| format!("cannot write {}", args.output.display()))?;
     summary.engine = engine.stats();
+    summary.estimates = engine.estimates();
     if let (Some(path), Some(p)) = (&args.plot, plot) {
         let name = args.ahrs.parent().and_then(|d| d.file_name()).map_or_else(
             || args.ahrs.display().to_string(),

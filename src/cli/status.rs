@@ -249,6 +249,43 @@ pub fn summary(samples: &[Sample]) -> String {
         );
     }
     row(&mut out, "ahrs", ahrs);
+    // The filter's estimates (NaN from a daemon without them, or before
+    // the first fix: then nothing is claimed).
+    let latency = m.one("trackfuse_tracker_latency_seconds");
+    if latency.is_finite() {
+        let sigma = m.one("trackfuse_tracker_latency_sigma_seconds");
+        row(
+            &mut out,
+            "estimates",
+            format!(
+                "tracker latency {:.3} ms ({}), AHRS heading error {:+.3} deg (1 sigma {:.3} deg), accelerometer noise {:.0} ug/sqrt(Hz) (configured {:.0})",
+                latency * 1e3,
+                if sigma > 0.0 {
+                    format!(
+                        "1 sigma {:.3} ms{}",
+                        sigma * 1e3,
+                        if sigma > crate::service::status::LATENCY_SETTLED_SIGMA_S {
+                            ", settling"
+                        } else {
+                            ""
+                        }
+                    )
+                } else {
+                    "held".to_string()
+                },
+                m.one("trackfuse_ahrs_heading_error_degrees"),
+                m.one("trackfuse_ahrs_heading_error_sigma_degrees"),
+                m.get(
+                    "trackfuse_accel_noise_ug_per_rthz",
+                    &[("density", "in_use")]
+                ),
+                m.get(
+                    "trackfuse_accel_noise_ug_per_rthz",
+                    &[("density", "configured")]
+                ),
+            ),
+        );
+    }
     row(
         &mut out,
         "tracker",

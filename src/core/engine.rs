@@ -17,6 +17,7 @@ use super::filter::{
 use super::mechanization::{ForcePolynomial, NavState, advance};
 use super::noise_estimate::{MOVING_SPEED_MPS, NoiseEstimator, ProbeStart};
 use super::time::Timestamp;
+use super::time_offset::{FixSample, NuisanceModel, TimeOffsetEstimator};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// Intervals between AHRS samples longer than this are bridged by a
@@ -43,11 +44,12 @@ pub const MAX_DIFFERENCING_S: f64 = 0.05;
 pub const GAP_TURN_RATE_SIGMA: f64 = 0.3;
 /// Fewest consecutive rejected fixes before a re-initialisation.
 pub const REJECT_RESET_MIN_FIXES: u32 = 3;
-/// The time offset is learned only while the reflector moves at least
-/// this fast, m/s, ...
-pub const OFFSET_MIN_SPEED_MPS: f64 = 0.1;
-/// ... and its velocity is known to this fraction of itself (1 sigma).
-pub const OFFSET_MAX_VELOCITY_FRACTION: f64 = 0.01;
+/// Below [`STANDING_SPEED_MPS`] of both the accelerometer centre and the
+/// reflector, the vehicle counts as standing still: nothing shows the
+/// heading error, which is then held. (A body that rocks on its suspension
+/// moves the reflector by a few mm/s; that tilts the lever arm, which says
+/// almost nothing about the heading and would only feed it noise.)
+pub use super::time_offset::STANDING_SPEED_MPS;
 /// A fix's change of the corrected force below this, m/s^2, leaves the
 /// interval's force polynomial as it is.
 pub const FORCE_REBUILD_MPS2: f64 = 1e-4;
@@ -56,9 +58,6 @@ pub const FORCE_REBUILD_MPS2: f64 = 1e-4;
 const STANDARD_GRAVITY_MPS2: f64 = 9.81;
 /// The covariance is propagated at least this often, s (and to every fix).
 pub const COVARIANCE_STEP_S: f64 = 0.01;
-/// Time constant with which the offset's reference velocity follows the
-/// filter's, s.
-pub const OFFSET_VELOCITY_TIME_S: f64 = 2.0;
 /// Consecutive fixes outside the gate that agree with each other (a
 /// straight line in time through their residuals, within their noise)
 /// re-initialise the position and velocity at once: dead reckoning has
@@ -253,6 +252,14 @@ pub struct Estimates {
     pub accel_noise_probes: u64,
 }
 
+impl Estimates {
+    /// What the engine starts from before any fix: the priors of `cfg`.
+    pub fn prior(cfg: &EngineConfig) -> Self {
+        let f = ErrorStateFilter::new(cfg.noise, cfg.time_offset, Vector3::zeros());
+        Engine::estimates_of(&f, &NoiseEstimator::new(cfg.noise.accel_density))
+    }
+}
+
 /// Upper bounds of the [`InnovationStats`] buckets: the 5, 25, 50, 75, 90,
 /// 95, 99 and 99.9 % quantiles of chi-square with 3 degrees of freedom, so
 /// that a filter whose covariance is honest puts those fractions of its
@@ -295,6 +302,8 @@ struct Node {
     t: Timestamp,
     c_b_g: Matrix3<f64>,
     f_b: Vector3<f64>,
+    /// The specific force in g as measured, uncorrected.
+    f_g_raw: Vector3<f64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -378,7 +387,7 @@ impl SensorErrors {
     fn of(f: &ErrorStateFilter) -> Self {
         Self {
             bias: f.bias,
-            psi: f.psi,
+            psi: f.psi(),
             tau: f.tau,
             accel_density: f.accel_density,
             cov: f
@@ -390,7 +399,7 @@ impl SensorErrors {
 
     fn restore(&self, f: &mut ErrorStateFilter) {
         f.bias = self.bias;
-        f.psi = self.psi;
+        f.set_psi(self.psi);
         f.tau = self.tau;
         f.accel_density = self.accel_density;
         f.cov
@@ -488,14 +497,10 @@ struct Solution {
     cov_t: Timestamp,
     nav: NavState,
     filter: ErrorStateFilter,
-    /// The velocity (g) the time offset's measurement column is taken at:
-    /// it follows the inertial increments exactly and the filter's
-    /// velocity only slowly ([`OFFSET_VELOCITY_TIME_S`]). Taken at the
-    /// filter's velocity, which jumps by a little at every fix, the column
-    /// would change from fix to fix as if the vehicle jerked, and the
-    /// filter would read those jumps as information on the offset that the
-    /// data do not hold (an overconfident, wandering offset).
-    v_ref_g: Vector3<f64>,
+    /// The inertial solution alone: the accelerometer centre moved by the
+    /// mechanization's increments and never by a fix (the time offset's
+    /// second differences are taken of it, `core::time_offset`).
+    inertial: NavState,
 }
 
 impl Solution {
@@ -519,6 +524,11 @@ struct Interval {
     t_k: Timestamp,
     h: f64,
     force: ForcePolynomial,
+    /// The same through the forces as measured: the time offset's inertial
+    /// solution is integrated with them, so that nothing the filter
+    /// learned from the (offset) fixes comes back in through its bias and
+    /// attitude-error corrections.
+    raw_force: ForcePolynomial,
     /// Lever arm in g by the measured attitude at both ends (linearly
     /// interpolated between them; the tilt correction is applied at use).
     lever_k: Vector3<f64>,
@@ -559,6 +569,12 @@ pub struct Engine {
     candidates: CandidateRun,
     /// The accelerometer noise the vehicle shows.
     noise_estimator: NoiseEstimator,
+    /// The tracker's time offset against the AHRS.
+    time_offset: TimeOffsetEstimator,
+    /// The lever arm's rate one and two samples ago (the time offset's
+    /// velocities are taken without the newest attitudes' noise, which the
+    /// fix's own prediction holds).
+    lever_rate_lag_g: [Vector3<f64>; 2],
     stats: EngineStats,
 }
 
@@ -579,6 +595,8 @@ impl Engine {
             lever_rate_g: Vector3::zeros(),
             candidates: CandidateRun::new(),
             noise_estimator: NoiseEstimator::new(cfg.noise.accel_density),
+            time_offset: TimeOffsetEstimator::new(cfg.time_offset, nuisance_model(&cfg.noise)),
+            lever_rate_lag_g: [Vector3::zeros(); 2],
             stats: EngineStats::default(),
             cfg,
         }
@@ -630,7 +648,7 @@ impl Engine {
     pub fn error_estimates(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
         self.solution
             .as_ref()
-            .map(|s| (s.filter.bias, s.filter.psi))
+            .map(|s| (s.filter.bias, s.filter.psi()))
     }
 
     /// What the filter has found about the installation (time offset,
@@ -639,15 +657,25 @@ impl Engine {
     /// carries into the next one.
     pub fn estimates(&self) -> Option<Estimates> {
         match (&self.solution, &self.carried) {
-            (Some(s), _) => Some(Self::estimates_of(&s.filter, &self.noise_estimator)),
+            (Some(s), _) => {
+                Some(self.with_offset(Self::estimates_of(&s.filter, &self.noise_estimator)))
+            }
             (None, Some(c)) => {
                 let mut f =
                     ErrorStateFilter::new(self.cfg.noise, self.cfg.time_offset, Vector3::zeros());
                 c.restore(&mut f);
-                Some(Self::estimates_of(&f, &self.noise_estimator))
+                Some(self.with_offset(Self::estimates_of(&f, &self.noise_estimator)))
             }
             (None, None) => None,
         }
+    }
+
+    /// `e` with the time offset of the estimator beside the filter.
+    fn with_offset(&self, mut e: Estimates) -> Estimates {
+        let (tau, sigma) = self.time_offset.estimate();
+        e.time_offset_s = tau;
+        e.time_offset_sigma_s = sigma;
+        e
     }
 
     fn estimates_of(f: &ErrorStateFilter, noise: &NoiseEstimator) -> Estimates {
@@ -656,9 +684,9 @@ impl Engine {
             time_offset_s: f.tau,
             time_offset_sigma_s: sd(TAU),
             time_offset_estimated: f.time_offset.is_estimated(),
-            heading_error_rad: f.psi.z,
+            heading_error_rad: f.psi().z,
             heading_sigma_rad: sd(HEADING),
-            tilt_rad: [f.psi.x, f.psi.y],
+            tilt_rad: [f.psi().x, f.psi().y],
             tilt_sigma_rad: [sd(PSI), sd(PSI + 1)],
             bias_mps2: f.bias,
             bias_sigma_mps2: Vector3::new(sd(B), sd(B + 1), sd(B + 2)),
@@ -725,10 +753,12 @@ impl Engine {
             return Err(Refused::NotAfterPrevious);
         }
         self.stats.ahrs_samples += 1;
+        let c_b_g = a.c_b_g();
         let node = Node {
             t: sample.t,
-            c_b_g: a.c_b_g(),
+            c_b_g,
             f_b: sample.f_b,
+            f_g_raw: c_b_g * sample.f_b,
         };
         self.jump = None;
         if let Some(cur) = self.cur {
@@ -739,6 +769,7 @@ impl Engine {
             } else {
                 h / (LEVER_RATE_TIME_S + h)
             };
+            self.lever_rate_lag_g = [self.lever_rate_g, self.lever_rate_lag_g[0]];
             self.lever_rate_g += (raw - self.lever_rate_g) * alpha;
         }
         match self.cur {
@@ -822,6 +853,9 @@ impl Engine {
             filter.accel_density = self.accel_density();
         }
         self.noise_estimator.drop_probes();
+        self.time_offset.drop_nodes();
+        let (tau, sigma) = self.time_offset.estimate();
+        filter.set_time_offset(tau, sigma);
         self.candidates.clear();
         let p_n = z - self.cfg.c_g_n * lever_g;
         self.solution = Some(Solution {
@@ -832,7 +866,10 @@ impl Engine {
                 v_g: Vector3::zeros(),
             },
             filter,
-            v_ref_g: Vector3::zeros(),
+            inertial: NavState {
+                p_n,
+                v_g: Vector3::zeros(),
+            },
         });
         self.stats.fixes_accepted += 1;
         self.last_fix = Some(LastFix {
@@ -847,7 +884,7 @@ impl Engine {
     }
 
     /// Specific force in g at a node, corrected for the estimated bias and
-    /// tilt: `(I - [psi x]) C_meas (f - bias)`.
+    /// tilt: `exp(-[psi x]) C_meas (f - bias)`.
     fn corrected_force(filter: Option<&ErrorStateFilter>, n: &Node) -> Vector3<f64> {
         match filter {
             Some(f) => f.correct_vector(&(n.c_b_g * (n.f_b - f.bias))),
@@ -858,33 +895,35 @@ impl Engine {
     fn build_interval(&self, cur: &Node, next: &Node) -> Interval {
         let filter = self.solution.as_ref().map(|s| &s.filter);
         let h = next.t.secs_since(cur.t);
-        let f_k = Self::corrected_force(filter, cur);
-        let f_next = Self::corrected_force(filter, next);
         let c_next = filter.map_or(next.c_b_g, |f| f.corrected(&next.c_b_g));
         let gap = h > AHRS_GAP_S;
-        let force = match (self.prev, gap) {
+        // The parabola through three nodes is only as good as their
+        // spacing is even: nodes microseconds apart (samples of a device
+        // without time stamps, read in one chunk) would put a huge slope
+        // into it. Far from even, a straight line.
+        let previous = match (self.prev, gap) {
             (Some(prev), false) => {
-                let f_prev = Self::corrected_force(filter, &prev);
                 let h_prev = cur.t.secs_since(prev.t);
-                // The parabola through three nodes is only as good as their
-                // spacing is even: nodes microseconds apart (samples of a
-                // device without time stamps, read in one chunk) would put
-                // a huge slope into it. Far from even, a straight line.
-                if h_prev > AHRS_GAP_S
-                    || h_prev * MAX_SPACING_RATIO < h
-                    || h * MAX_SPACING_RATIO < h_prev
-                {
-                    ForcePolynomial::linear(f_k, f_next, h)
-                } else {
-                    ForcePolynomial::quadratic(f_prev, h_prev, f_k, f_next, h)
-                }
+                let even = h_prev <= AHRS_GAP_S
+                    && h_prev * MAX_SPACING_RATIO >= h
+                    && h * MAX_SPACING_RATIO >= h_prev;
+                even.then_some((prev, h_prev))
             }
-            _ => ForcePolynomial::linear(f_k, f_next, h),
+            _ => None,
         };
+        let polynomial = |f: &dyn Fn(&Node) -> Vector3<f64>| match previous {
+            Some((prev, h_prev)) => {
+                ForcePolynomial::quadratic(f(&prev), h_prev, f(cur), f(next), h)
+            }
+            None => ForcePolynomial::linear(f(cur), f(next), h),
+        };
+        let force = polynomial(&|n: &Node| Self::corrected_force(filter, n));
+        let raw_force = polynomial(&|n: &Node| n.f_g_raw);
         Interval {
             t_k: cur.t,
             h,
             force,
+            raw_force,
             lever_k: cur.c_b_g * self.cfg.lever_arm_b,
             lever_next: next.c_b_g * self.cfg.lever_arm_b,
             c_b_n_next: self.cfg.c_g_n * c_next,
@@ -947,6 +986,12 @@ impl Engine {
         }
         self.advance_to(next.t, &iv, false);
         self.noise_estimator.advance(iv.h);
+        if let Some(s) = self.solution.as_ref() {
+            let a_n = self.cfg.c_g_n
+                * (iv.force.at(iv.h) + self.cfg.earth.kinematic_acceleration(&s.nav.v_g));
+            self.time_offset
+                .advance(iv.h, &iv.c_b_n_next, &next.f_b, &a_n);
+        }
         // The covariance can only turn non-finite in an update (apply_fix
         // checks it there); the navigation state is checked every sample.
         if self.solution.as_ref().is_some_and(|s| !s.nav_is_sane()) {
@@ -1001,7 +1046,7 @@ impl Engine {
                             + (AHRS_GAP_ACCEL_SIGMA * dt).powi(2)
                             + lever_rate * lever_rate;
                         sol.nav.v_g = self.cfg.c_g_n.transpose() * v_n;
-                        sol.v_ref_g = sol.nav.v_g;
+                        sol.inertial = sol.nav;
                         // The state is at the sample time, the fix `age`
                         // before it.
                         sol.nav.p_n += v_n * age;
@@ -1047,9 +1092,21 @@ impl Engine {
         }
         let tau0 = s.t.secs_since(iv.t_k);
         let d = t.secs_since(s.t);
-        let v_before = s.nav.v_g;
+        let before = s.nav;
         advance(&cfg.earth, &cfg.c_g_n, &mut s.nav, &iv.force, tau0, d);
-        s.v_ref_g += s.nav.v_g - v_before;
+        // The inertial solution moves as the filter's does, less what the
+        // corrections added to the force.
+        let diff = ForcePolynomial {
+            c0: iv.force.c0 - iv.raw_force.c0,
+            c1: iv.force.c1 - iv.raw_force.c1,
+            c2: iv.force.c2 - iv.raw_force.c2,
+        };
+        let (dv, dp) = diff.integrals(tau0, d);
+        // (The filter's position moves with its own velocity, which the
+        // fixes correct; the inertial one with the inertial velocity.)
+        let carried = (s.inertial.v_g - before.v_g) * d;
+        s.inertial.p_n += s.nav.p_n - before.p_n + cfg.c_g_n * (carried - dp);
+        s.inertial.v_g += s.nav.v_g - before.v_g - dv;
         s.t = t;
         // The covariance moves in steps of its own: to each fix (weighed
         // with the covariance of its own instant) and otherwise every
@@ -1090,28 +1147,15 @@ impl Engine {
         // saw the reflector `tau` before its time stamp.
         let tau_in = t.secs_since(iv.t_k);
         let v_r = c_g_n * s.nav.v_g + lever_rate_n;
-        let since_fix = self.last_fix.map_or(0.0, |f| t.secs_since(f.t).max(0.0));
-        let w = (since_fix / OFFSET_VELOCITY_TIME_S).min(1.0);
-        s.v_ref_g += (s.nav.v_g - s.v_ref_g) * w;
         let a_r = c_g_n * (iv.force.at(tau_in) + earth.kinematic_acceleration(&s.nav.v_g));
-        // The offset's column is taken at the accelerometer centre's
-        // velocity alone: the lever arm's rate comes from differences of
-        // measured attitudes, which hold the AHRS's own attitude-error
-        // changes, and those are what this fix's residual holds too. A
-        // column and a residual that share an error make the offset learn
-        // it as signal (a millisecond after a minute, always the same
-        // way); without it the column is a few per cent off in turns, which
-        // slows the offset down but does not move where it settles (the
-        // prediction itself carries the full reflector velocity).
-        let v_ref = c_g_n * s.v_ref_g;
         let shift = |tau: f64| -v_r * tau + a_r * (0.5 * tau * tau);
         let tau = s.filter.tau;
         let predicted = s.nav.p_n + c_g_n * lever_g + shift(tau);
         let model = FixModel {
             lever_cols: cols,
             h_v: -tau,
-            h_tau: -v_ref + a_r * tau,
-            observe_tau: offset_is_observable(&s.filter, &v_r),
+            h_tau: -v_r + a_r * tau,
+            hold_heading: s.nav.v_g.norm() < STANDING_SPEED_MPS && v_r.norm() < STANDING_SPEED_MPS,
         };
         let residual = z - predicted;
         let inn = s.filter.innovation(residual, &r, &model);
@@ -1164,7 +1208,7 @@ impl Engine {
                 &iv.c_b_g_next,
                 &iv.f_b_next,
                 &s.filter.bias,
-                &s.filter.psi,
+                &s.filter.psi(),
             );
             // The force over the rest of the interval (at most one AHRS
             // period) changes by the bias change plus the attitude-error
@@ -1173,6 +1217,28 @@ impl Engine {
             let moved = dx.fixed_rows::<3>(B).norm()
                 + dx.fixed_rows::<3>(PSI).norm() * a_r.norm().max(STANDARD_GRAVITY_MPS2);
             rebuild = moved > FORCE_REBUILD_MPS2;
+            // The fix, with the inertial solution at its time, for the time
+            // offset's second differences.
+            let sample = FixSample {
+                t,
+                z,
+                p_inertial: s.inertial.p_n + c_g_n * lever_meas,
+                v_inertial: c_g_n * (s.inertial.v_g + self.lever_rate_lag_g[1]),
+                fix_var: r.x,
+                accel_density: s.filter.accel_density,
+            };
+            if let Some((tau, sigma)) = self.time_offset.on_fix(&sample) {
+                // A new offset moves the fix the filter follows by the
+                // reflector's velocity times the change: move the solution
+                // with it, so that the prediction of the next fix is where
+                // it was (and the velocity by the acceleration times it).
+                let old = s.filter.tau;
+                let delta = tau - old;
+                s.nav.p_n += v_r * delta - a_r * (0.5 * (tau * tau - old * old));
+                s.nav.v_g += c_g_n.transpose() * (a_r * delta);
+                s.filter.set_time_offset(tau, sigma);
+                rebuild = true;
+            }
         } else {
             // Re-initialise from the fix (moved to its time stamp's instant
             // by the time offset): after an invalid period, after
@@ -1191,8 +1257,9 @@ impl Engine {
                 None => s.filter.reset_position(r),
             }
             s.nav.p_n = z_at_t - c_g_n * lever_g;
-            s.v_ref_g = s.nav.v_g;
+            s.inertial = s.nav;
             self.noise_estimator.drop_probes();
+            self.time_offset.drop_nodes();
         }
         self.candidates.clear();
         if !s.is_healthy() {
@@ -1268,6 +1335,20 @@ impl Engine {
         // The reflector moves relative to the accelerometer as the body turns.
         velocity += self.cfg.c_g_n * self.lever_rate_g;
         let var = s.filter.reflector_var(&cols);
+        if !var.iter().all(|v| *v >= 0.0 && v.is_finite()) {
+            // The covariance rounded indefinite (variances of metres
+            // cancelling to micrometres, with a lever arm of tens of metres
+            // and degrees of tilt): a numerical accident, which must never
+            // reach the output. The solution is dropped; the next fix
+            // starts over.
+            self.solution = None;
+            self.last_fix = None;
+            self.stats.resets += 1;
+            return FusedState {
+                since_fix_ns: None,
+                ..invalid
+            };
+        }
         let fresh = !self.lost_since_fix && age <= self.cfg.tracker_timeout_ns;
         let (mode, position, var) = if fresh {
             let grown = (var - fix.post_var).map(|x| x.max(0.0));
@@ -1288,14 +1369,25 @@ impl Engine {
     }
 }
 
-/// The time offset shows in a fix as the reflector's velocity times the
-/// offset; a fix may move it only while that velocity is known to a small
-/// fraction of itself (the vehicle moves and the velocity has converged).
-fn offset_is_observable(f: &ErrorStateFilter, v_r: &Vector3<f64>) -> bool {
-    let speed = v_r.norm();
-    let var_v = f.cov[(V, V)] + f.cov[(V + 1, V + 1)] + f.cov[(V + 2, V + 2)];
-    speed >= OFFSET_MIN_SPEED_MPS && var_v <= (OFFSET_MAX_VELOCITY_FRACTION * speed).powi(2)
+/// The sizes of the acceleration errors the time offset's estimator takes
+/// as nuisances, from the filter's error models: the tilt's leak of
+/// gravity, the bias, the heading error, and 1 % of scale and axis error.
+fn nuisance_model(n: &NoiseModel) -> NuisanceModel {
+    let gravity = STANDARD_GRAVITY_MPS2;
+    NuisanceModel {
+        tilt_accel: gravity * n.tilt_sigma,
+        tilt_accel_walk: gravity * n.tilt_sigma * (2.0 / n.tilt_time).sqrt(),
+        bias: n.bias_initial,
+        bias_walk: n.bias_walk,
+        heading: n.heading_sigma,
+        heading_walk: n.heading_sigma * (2.0 / n.heading_time).sqrt(),
+        scale: NUISANCE_SCALE,
+    }
 }
+
+/// Prior of the accelerometer's horizontal scale and axis errors the time
+/// offset's estimator allows for (1 sigma, fraction).
+const NUISANCE_SCALE: f64 = 0.01;
 
 /// What a virtual occlusion starting at a fix takes of the filter
 /// (`core::noise_estimate`): its estimates, and the covariance of the
@@ -1321,7 +1413,7 @@ fn probe_start(
     ProbeStart {
         t,
         bias: f.bias,
-        psi: f.psi,
+        psi: f.psi(),
         sigma: m * f.cov * m.transpose(),
     }
 }

@@ -46,7 +46,9 @@
 //! nanoseconds; `tests::structured_propagation_matches_dense` checks it
 //! against the plain `F P F^T + Q`.
 
-use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
+
+pub use super::time_offset::TimeOffsetModel;
 
 pub const N: usize = 13;
 pub type Cov = SMatrix<f64, N, N>;
@@ -83,45 +85,16 @@ pub struct NoiseModel {
     pub velocity_initial: f64,
 }
 
-/// The tracker's time offset against the AHRS: prior, random walk and the
-/// bound the estimate never leaves, s.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TimeOffsetModel {
-    /// Prior mean (relative to the fixes' time stamps), s.
-    pub initial: f64,
-    /// Prior 1 sigma, s; 0 freezes the offset at `initial`.
-    pub sigma: f64,
-    /// Random walk, s/sqrt(s) (0 when frozen).
-    pub walk: f64,
-    /// The estimate stays within `+- bound` of the time stamps, s.
-    pub bound: f64,
-}
-
-impl TimeOffsetModel {
-    /// An offset known to be `initial`: not estimated.
-    pub fn frozen(initial: f64) -> Self {
-        Self {
-            initial,
-            sigma: 0.0,
-            walk: 0.0,
-            bound: initial.abs(),
-        }
-    }
-
-    pub fn is_estimated(&self) -> bool {
-        self.sigma > 0.0
-    }
-}
-
 /// A fix weighed against the prediction: its innovation, and what the
 /// update needs of that computation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Weighed {
     pub innovation: Innovation,
     s_inv: Matrix3<f64>,
-    /// `P H^T`.
+    /// `P H^T`, the fix's noise and its measurement matrix.
     pht: SMatrix<f64, N, 3>,
-    observe_tau: bool,
+    r: Vector3<f64>,
+    model: FixModel,
 }
 
 /// What the filter reports about one measurement update.
@@ -143,13 +116,11 @@ pub struct FixModel {
     pub h_v: f64,
     /// `-v_r + a_r tau`: the predicted fix against the time offset.
     pub h_tau: Vector3<f64>,
-    /// Whether this fix may move the time offset. The prediction is
-    /// bilinear in velocity and offset: linearised at a velocity that is
-    /// itself still uncertain (after a start, at rest), a fix would turn
-    /// velocity noise into a confident, wrong offset. Without it the
-    /// offset's gain is zero (its uncertainty still widens the gate), a
-    /// suboptimal gain that the Joseph form keeps the covariance right for.
-    pub observe_tau: bool,
+    /// The vehicle stands still: nothing can show the heading error, and
+    /// a fix must not move it through its correlations with the position
+    /// (its gain row is zeroed; the Joseph form keeps the covariance right
+    /// for that gain).
+    pub hold_heading: bool,
 }
 
 impl FixModel {
@@ -160,7 +131,7 @@ impl FixModel {
             lever_cols,
             h_v: 0.0,
             h_tau: Vector3::zeros(),
-            observe_tau: false,
+            hold_heading: false,
         }
     }
 
@@ -196,8 +167,11 @@ pub struct ErrorStateFilter {
     pub cov: Cov,
     /// Estimated accelerometer bias in b, m/s^2.
     pub bias: Vector3<f64>,
-    /// Estimated AHRS attitude error in g (east, north: tilt; up: heading), rad.
-    pub psi: Vector3<f64>,
+    /// Estimated AHRS attitude error in g (east, north: tilt; up: heading),
+    /// rad; set through [`Self::set_psi`], which keeps `correction` with it.
+    psi: Vector3<f64>,
+    /// `exp(-[psi x])`: the exact rotation the estimate stands for.
+    correction: Matrix3<f64>,
     /// Estimated tracker time offset, s (fix stamp minus when it was true).
     pub tau: f64,
     pub noise: NoiseModel,
@@ -232,6 +206,7 @@ impl ErrorStateFilter {
             cov,
             bias: Vector3::zeros(),
             psi: Vector3::zeros(),
+            correction: Matrix3::identity(),
             tau: time_offset.initial,
             noise,
             time_offset,
@@ -239,25 +214,37 @@ impl ErrorStateFilter {
         }
     }
 
-    /// `I - [psi x]`: turns a measured vector in g into the corrected one.
+    /// The estimated attitude error, rad.
     #[inline]
-    fn correction(&self) -> Matrix3<f64> {
-        let (e, n, u) = (self.psi.x, self.psi.y, self.psi.z);
-        Matrix3::new(1.0, u, -n, -u, 1.0, e, n, -e, 1.0)
+    pub fn psi(&self) -> Vector3<f64> {
+        self.psi
+    }
+
+    /// Sets the attitude error estimate, and the rotation it stands for.
+    pub fn set_psi(&mut self, psi: Vector3<f64>) {
+        self.psi = psi;
+        // The exact rotation, not its first order `I - [psi x]`: a heading
+        // error of a few degrees (a magnetometer near steel) would
+        // otherwise stretch the lever arm by psi^2/2 (a millimetre at 6 deg
+        // on 0.3 m), which the filter reads as more heading error and
+        // follows away (a start of motion with the heading held at its
+        // 1 deg prior did). The linearisation about it, `[v x]`, is the
+        // same to first order in the correction.
+        self.correction = *Rotation3::new(-psi).matrix();
     }
 
     /// The attitude `C_b^g` corrected for the estimated attitude error:
-    /// `(I - [psi x]) C_meas`.
+    /// `exp(-[psi x]) C_meas`.
     #[inline]
     pub fn corrected(&self, c_b_g_measured: &Matrix3<f64>) -> Matrix3<f64> {
-        self.correction() * c_b_g_measured
+        self.correction * c_b_g_measured
     }
 
     /// A vector in g corrected for the estimated attitude error:
-    /// `(I - [psi x]) v`.
+    /// `exp(-[psi x]) v`.
     #[inline]
     pub fn correct_vector(&self, v: &Vector3<f64>) -> Vector3<f64> {
-        v - self.psi.cross(v)
+        self.correction * v
     }
 
     /// Propagates the covariance over `d` seconds. `c_b_n` is the corrected
@@ -342,6 +329,18 @@ impl ErrorStateFilter {
         p_pp + cross + cross.transpose() + lever_cols * p_psipsi * lever_cols.transpose()
     }
 
+    /// Takes the time offset `tau` with its 1 sigma from the estimator
+    /// beside the filter (`core::time_offset`); its correlations with the
+    /// other states start again from zero.
+    pub fn set_time_offset(&mut self, tau: f64, sigma: f64) {
+        for j in 0..N {
+            self.cov[(TAU, j)] = 0.0;
+            self.cov[(j, TAU)] = 0.0;
+        }
+        self.cov[(TAU, TAU)] = sigma * sigma;
+        self.tau = tau;
+    }
+
     /// The diagonal of [`Self::reflector_cov`]: the output's per-axis
     /// variances, at a third of the work.
     #[inline]
@@ -386,7 +385,8 @@ impl ErrorStateFilter {
             innovation: Innovation { residual, d2 },
             s_inv,
             pht,
-            observe_tau: model.observe_tau,
+            r: *r,
+            model: *model,
         })
     }
 
@@ -395,32 +395,56 @@ impl ErrorStateFilter {
     /// and velocity); bias, attitude error and time offset are applied
     /// here (the offset kept within its bound).
     pub fn update(&mut self, w: &Weighed) -> ErrorVector {
+        // The time offset is a consider state: its value and variance come
+        // from `core::time_offset`, never from a fix's update (its gain row
+        // is zero), but its uncertainty widens every prediction and builds
+        // the correlations that carry it into dead reckoning.
         let mut k: SMatrix<f64, N, 3> = w.pht * w.s_inv;
-        if !w.observe_tau {
-            k.row_mut(TAU).fill(0.0);
+        k.row_mut(TAU).fill(0.0);
+        if w.model.hold_heading {
+            k.row_mut(HEADING).fill(0.0);
         }
         // P+ = P - K (P H^T)^T, then the upper triangle mirrored onto the
         // lower, so that it stays exactly symmetric at half the work of
-        // the Joseph form. For the optimal gain this is the Joseph form's
+        // the Joseph form. For an optimal gain this is the Joseph form's
         // value. With the offset's gain row zeroed (a consider state) the
         // Joseph form also subtracts `(P H^T)_tau K^T` from the offset's
         // row: the product leaves that row alone and gets its column
         // right, and because the offset is the last state its column is
         // the upper triangle, which the mirroring copies onto the row.
         // (A unit test compares it with the Joseph form for both gains.)
-        // In f64 the subtraction cannot round the covariance indefinite
-        // for the variances this filter holds: after 10 s of dead
-        // reckoning a metre squared against a fix's 1e-10 m^2 loses 2e-6
-        // of the posterior.
+        //
+        // The subtraction of two nearly equal variances can round the
+        // covariance indefinite where a fix removes almost all of a
+        // state's uncertainty (the first fixes, a 100 m lever arm with
+        // degrees of tilt against micrometres of tracker noise): when any
+        // variance falls by more than JOSEPH_BELOW, or below zero, the
+        // update is done again in Joseph form, which keeps it positive.
+        // In steady tracking a fix takes about half of the position's
+        // variance and the plain form serves.
+        let prior = self.cov;
         subtract_outer(&mut self.cov, &k, &w.pht);
         mirror_upper(&mut self.cov);
+        let steep = w.model.hold_heading
+            || (0..N).any(|i| {
+                let (before, after) = (prior[(i, i)], self.cov[(i, i)]);
+                // A NaN counts as a fall.
+                let kept = after
+                    .partial_cmp(&(before * JOSEPH_BELOW))
+                    .is_some_and(|o| o.is_ge());
+                before > 0.0 && !kept
+            });
+        if steep {
+            self.cov = prior;
+            subtract_outer(&mut self.cov, &k, &w.pht);
+            let aht = w.model.pht(&self.cov);
+            let correction = aht - k * Matrix3::from_diagonal(&w.r);
+            subtract_outer(&mut self.cov, &correction, &k);
+            symmetrise(&mut self.cov);
+        }
         let dx = k * w.innovation.residual;
         self.bias += dx.fixed_rows::<3>(B);
-        self.psi += dx.fixed_rows::<3>(PSI);
-        let bound = self.time_offset.bound;
-        if self.time_offset.is_estimated() {
-            self.tau = (self.tau + dx[TAU]).clamp(-bound, bound);
-        }
+        self.set_psi(self.psi + dx.fixed_rows::<3>(PSI));
         dx
     }
 
@@ -548,6 +572,22 @@ fn subtract_outer(m: &mut Cov, a: &SMatrix<f64, N, 3>, b: &SMatrix<f64, N, 3>) {
     }
 }
 
+/// A variance that a fix reduces below this fraction of itself has the
+/// update done in Joseph form.
+const JOSEPH_BELOW: f64 = 1e-3;
+
+/// Replaces each off-diagonal pair by its mean.
+#[inline]
+fn symmetrise(m: &mut Cov) {
+    for j in 0..N {
+        for i in 0..j {
+            let x = 0.5 * (m[(i, j)] + m[(j, i)]);
+            m[(i, j)] = x;
+            m[(j, i)] = x;
+        }
+    }
+}
+
 /// Copies the upper triangle onto the lower.
 #[inline]
 fn mirror_upper(m: &mut Cov) {
@@ -627,7 +667,7 @@ mod tests {
     fn structured_propagation_matches_dense() {
         let mut f = ErrorStateFilter::new(noise(), offset(), Vector3::repeat(1e-9));
         f.cov = random_spd(7);
-        f.psi = Vector3::new(1e-4, -2e-4, 3e-3);
+        f.set_psi(Vector3::new(1e-4, -2e-4, 3e-3));
         let c_g_n = Euler::from_deg(-40.0, 0.2, 1.5).c_g_b();
         let c_b_g = Euler::from_deg(123.0, 2.0, -3.0).c_b_g();
         let c_b_n = c_g_n * c_b_g;
@@ -675,14 +715,17 @@ mod tests {
 
     #[test]
     fn structured_update_matches_textbook_form() {
+        // With the offset uncorrelated and outside H, the optimal gain has
+        // a zero offset row: the plain textbook update.
         let mut f = ErrorStateFilter::new(noise(), offset(), Vector3::repeat(1e-9));
         f.cov = random_spd(11);
+        f.set_time_offset(0.0, 0.004);
         let c_g_n = Euler::from_deg(-40.0, 0.2, 1.5).c_g_b();
         let model = FixModel {
             lever_cols: ErrorStateFilter::lever_columns(&c_g_n, &Vector3::new(0.2, -0.1, 0.8)),
             h_v: -0.008,
-            h_tau: Vector3::new(-1.2, 0.4, 0.01),
-            observe_tau: true,
+            h_tau: Vector3::zeros(),
+            hold_heading: false,
         };
         let h = dense_h(&model);
         let r = Vector3::repeat(0.3);
@@ -714,7 +757,7 @@ mod tests {
     }
 
     #[test]
-    fn an_unobserved_offset_keeps_its_estimate_and_an_honest_covariance() {
+    fn the_offset_is_a_consider_state_with_an_honest_covariance() {
         let mut f = ErrorStateFilter::new(noise(), offset(), Vector3::repeat(1e-9));
         f.cov = random_spd(13);
         f.tau = 0.003;
@@ -723,7 +766,7 @@ mod tests {
             lever_cols: ErrorStateFilter::lever_columns(&c_g_n, &Vector3::new(0.2, -0.1, 0.8)),
             h_v: -0.003,
             h_tau: Vector3::new(-1.2, 0.4, 0.01),
-            observe_tau: false,
+            hold_heading: false,
         };
         let h = dense_h(&model);
         let r = Vector3::repeat(0.3);
@@ -745,27 +788,6 @@ mod tests {
     }
 
     #[test]
-    fn the_time_offset_stays_within_its_bound() {
-        let mut f = ErrorStateFilter::new(noise(), offset(), Vector3::repeat(1e-12));
-        // A velocity of 1 m/s along x and a fix 1 m behind: explained by a
-        // 1 s offset, which the bound of 50 ms does not allow.
-        let model = FixModel {
-            lever_cols: Matrix3::zeros(),
-            h_v: 0.0,
-            h_tau: Vector3::new(-1.0, 0.0, 0.0),
-            observe_tau: true,
-        };
-        let r = Vector3::repeat(1e-12);
-        for _ in 0..10 {
-            let y = Vector3::new(-1.0, 0.0, 0.0);
-            let w = f.innovation(y, &r, &model).unwrap();
-            f.update(&w);
-            assert!(f.tau.abs() <= 0.05 + 1e-15, "{}", f.tau);
-        }
-        assert!(f.is_healthy());
-    }
-
-    #[test]
     fn a_frozen_time_offset_never_moves() {
         let mut f = ErrorStateFilter::new(
             noise(),
@@ -776,7 +798,7 @@ mod tests {
             lever_cols: Matrix3::zeros(),
             h_v: -0.004,
             h_tau: Vector3::new(-1.5, 0.2, 0.0),
-            observe_tau: true,
+            hold_heading: false,
         };
         let r = Vector3::repeat(1e-8);
         let y = Vector3::new(0.01, -0.003, 0.0);
@@ -814,7 +836,7 @@ mod tests {
         let mut f = ErrorStateFilter::new(noise(), offset(), Vector3::repeat(1e-9));
         f.cov = random_spd(9);
         f.bias = Vector3::new(1e-3, 2e-3, -1e-3);
-        f.psi = Vector3::new(1e-4, 2e-4, 0.02);
+        f.set_psi(Vector3::new(1e-4, 2e-4, 0.02));
         f.tau = 0.008;
         let before = f.clone();
         f.reset_position_velocity(Vector3::repeat(1e-9), Vector3::repeat(4e-6));

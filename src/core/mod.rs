@@ -10,3 +10,4 @@ pub mod mechanization;
 pub mod noise_estimate;
 pub mod rewind;
 pub mod time;
+pub mod time_offset;

@@ -24,6 +24,7 @@
 mod ahrs;
 pub mod capture;
 mod csv;
+pub mod estimates;
 mod output;
 mod tracker;
 mod truth;

@@ -139,6 +139,11 @@ impl<W: Write> TrackerWriter<W> {
         }
     }
 
+    /// Writes a comment line (`line` starts with `#`).
+    pub fn comment(&mut self, line: &str) -> io::Result<()> {
+        writeln!(self.out, "{line}")
+    }
+
     /// Writes out what is buffered.
     pub fn flush(&mut self) -> io::Result<()> {
         self.out.flush()

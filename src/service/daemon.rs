@@ -18,7 +18,7 @@ use tokio::signal::unix::{SignalKind, signal};
 use tokio::sync::{mpsc, watch};
 
 use crate::config::Config;
-use crate::core::engine::{Engine, Mode};
+use crate::core::engine::{Engine, Estimates, Mode};
 use crate::core::rewind::RewindingEngine;
 use crate::error::CliError;
 use crate::protocol::subscriptions::SubscriptionTable;
@@ -183,8 +183,13 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
                 config_path.display()
             );
             Some(
-                Recorder::start(session.clone(), &provenance, status.clone())
-                    .context("cannot start the recorder thread")?,
+                Recorder::start(
+                    session.clone(),
+                    &provenance,
+                    &Estimates::prior(&plan.engine),
+                    status.clone(),
+                )
+                .context("cannot start the recorder thread")?,
             )
         }
         None => None,
@@ -223,7 +228,8 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
         plan.fusion.period,
     )
     .with_reload(fusion_reload_rx)
-    .with_watchdog(Watchdog::new(notifier.clone()));
+    .with_watchdog(Watchdog::new(notifier.clone()))
+    .with_latency_subtracted(config.tracker.latency_ms);
     let publisher = publisher.with_reload(output_reload_rx);
 
     let publisher_task = tokio::spawn(publisher.run(estimate_rx));

@@ -32,6 +32,10 @@ use crate::service::status::{Metrics, Snapshot, Status};
 /// the timer takes over the stream.
 pub const AHRS_STALE: Duration = Duration::from_millis(100);
 
+/// The recording gets a line with the filter's estimates this often, ns
+/// (`files::estimates`).
+const ESTIMATES_ROW_INTERVAL_NS: i64 = (crate::files::estimates::RECORD_INTERVAL_S * 1e9) as i64;
+
 /// Fused speed below which an estimate is flagged stationary (bit2).
 pub const STATIONARY_SPEED_MPS: f64 = 0.005;
 
@@ -76,6 +80,12 @@ pub struct FusionTask {
     rejected_fix: RateLimit,
     drops: RateLimit,
     seen_rejections: u64,
+    /// `tracker.latency_ms`: what the fixes' time stamps already had
+    /// subtracted (the status reports the latency as this plus the
+    /// estimated offset).
+    latency_subtracted_ms: f64,
+    /// When the recording gets its next estimates line.
+    next_estimates_row: Timestamp,
 }
 
 impl FusionTask {
@@ -109,7 +119,16 @@ impl FusionTask {
             rejected_fix: RateLimit::per_second(),
             drops: RateLimit::per_second(),
             seen_rejections: 0,
+            latency_subtracted_ms: 0.0,
+            next_estimates_row: clock.now(),
         }
+    }
+
+    /// The tracker latency the sources subtract from each fix's time,
+    /// `tracker.latency_ms`, for the status.
+    pub fn with_latency_subtracted(mut self, latency_ms: f64) -> Self {
+        self.latency_subtracted_ms = latency_ms;
+        self
     }
 
     /// Takes reloaded settings from `reload` (applied between two events,
@@ -202,6 +221,13 @@ impl FusionTask {
                         self.last_device_t = Some(device_t);
                         if let Some(r) = &self.recorder {
                             r.record(Row::Ahrs(sample));
+                            if now >= self.next_estimates_row
+                                && let Some(e) = self.engine.engine().estimates()
+                            {
+                                r.record(Row::Estimates(e));
+                                self.next_estimates_row =
+                                    Timestamp(now.0.saturating_add(ESTIMATES_ROW_INTERVAL_NS));
+                            }
                         }
                         self.publish(state, false);
                         self.note_rejections(now);
@@ -273,10 +299,13 @@ impl FusionTask {
     }
 
     fn update_snapshot(&self) {
+        let engine = self.engine.engine();
         self.status.set_snapshot(Snapshot {
             state: self.last_state,
+            estimates: engine.estimates(),
+            latency_subtracted_ms: self.latency_subtracted_ms,
             ahrs_device_t: self.last_device_t,
-            engine: self.engine.engine().stats(),
+            engine: engine.stats(),
             rewind: self.engine.stats(),
         });
     }
@@ -321,8 +350,15 @@ impl FusionTask {
                 }
                 _ => Vector3::zeros(),
             };
+            // The fix saw the reflector the estimated offset before its
+            // time stamp: that is the estimate's time.
+            let offset_ns = self
+                .engine
+                .engine()
+                .time_offset()
+                .map_or(0, |(tau, _)| (tau * 1e9).round() as i64);
             return FusedState {
-                t: fix.t,
+                t: Timestamp(fix.t.0.saturating_sub(offset_ns)),
                 mode: Mode::Tracker,
                 position: z,
                 velocity,

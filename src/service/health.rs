@@ -581,6 +581,85 @@ impl Health {
         );
         x.counter("trackfuse_filter_resets_total", &[], e.resets);
         x.family(
+            "trackfuse_filter_agreeing_resets_total",
+            "counter",
+            "Of those, the ones made from three consecutive fixes outside the gate that agreed with each other (a reacquisition after dead reckoning drifted past the gate, or an AHRS heading step).",
+        );
+        x.counter("trackfuse_filter_agreeing_resets_total", &[], e.run_resets);
+
+        // What the filter has found about the installation (NaN before
+        // the first fix).
+        let est = snap.estimates;
+        let or_nan =
+            |f: &dyn Fn(&crate::core::engine::Estimates) -> f64| est.as_ref().map_or(f64::NAN, f);
+        x.family(
+            "trackfuse_tracker_latency_seconds",
+            "gauge",
+            "The tracker's latency against the AHRS: tracker.latency_ms (subtracted from every fix's time) plus the offset the filter estimates.",
+        );
+        let subtracted = snap.latency_subtracted_ms * 1e-3;
+        x.sample(
+            "trackfuse_tracker_latency_seconds",
+            &[],
+            or_nan(&|e| subtracted + e.time_offset_s),
+        );
+        x.family(
+            "trackfuse_tracker_latency_sigma_seconds",
+            "gauge",
+            "1 sigma of that estimate (0 when held at tracker.latency_ms).",
+        );
+        x.sample(
+            "trackfuse_tracker_latency_sigma_seconds",
+            &[],
+            or_nan(&|e| e.time_offset_sigma_s),
+        );
+        x.family(
+            "trackfuse_ahrs_heading_error_degrees",
+            "gauge",
+            "The AHRS heading minus the heading the alignment was made with, as the filter estimates it.",
+        );
+        x.sample(
+            "trackfuse_ahrs_heading_error_degrees",
+            &[],
+            or_nan(&|e| e.heading_error_rad.to_degrees()),
+        );
+        x.family(
+            "trackfuse_ahrs_heading_error_sigma_degrees",
+            "gauge",
+            "1 sigma of that estimate.",
+        );
+        x.sample(
+            "trackfuse_ahrs_heading_error_sigma_degrees",
+            &[],
+            or_nan(&|e| e.heading_sigma_rad.to_degrees()),
+        );
+        x.family(
+            "trackfuse_accel_noise_ug_per_rthz",
+            "gauge",
+            "The accelerometer white noise density, ug/sqrt(Hz): in use (at least the configured, raised to what dead reckoning through virtual occlusions shows) and configured.",
+        );
+        let micro_g = 1e-6 * crate::config::STANDARD_GRAVITY;
+        x.sample(
+            "trackfuse_accel_noise_ug_per_rthz",
+            &[("density", "in_use")],
+            or_nan(&|e| e.accel_noise_density / micro_g),
+        );
+        x.sample(
+            "trackfuse_accel_noise_ug_per_rthz",
+            &[("density", "configured")],
+            or_nan(&|e| e.accel_noise_configured / micro_g),
+        );
+        x.family(
+            "trackfuse_accel_noise_probes_total",
+            "counter",
+            "Virtual occlusions that measured the accelerometer noise.",
+        );
+        x.counter(
+            "trackfuse_accel_noise_probes_total",
+            &[],
+            est.map_or(0, |e| e.accel_noise_probes),
+        );
+        x.family(
             "trackfuse_late_fixes_rewound_total",
             "counter",
             "Late fixes applied by rewinding the engine.",

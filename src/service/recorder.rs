@@ -16,7 +16,7 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use crate::core::engine::{AhrsSample, TrackerReport};
+use crate::core::engine::{AhrsSample, Estimates, TrackerReport};
 use crate::files::{AhrsWriter, TrackerWriter};
 use crate::service::recording::{REOPEN_INTERVAL, RecordingFile, Session, WriterHealth};
 use crate::service::status::{Metrics, RECORD_FUSED, Status};
@@ -28,6 +28,10 @@ pub const RECORD_CHANNEL: usize = 4096;
 pub enum Row {
     Ahrs(AhrsSample),
     Tracker(TrackerReport),
+    /// The filter's estimates: a comment line of T.csv
+    /// (`files::estimates`), so that a replay of the recording starts
+    /// from them.
+    Estimates(Estimates),
 }
 
 /// The fusion task's end of the recorder.
@@ -44,10 +48,20 @@ impl Recorder {
     /// `session`'s base and the two files (a `#` provenance line, then the
     /// header). Touches no disk itself: a directory that cannot be made is
     /// the thread's warning, never an error here.
-    pub fn start(session: Arc<Session>, provenance: &str, status: Arc<Status>) -> io::Result<Self> {
+    /// `estimates` is the filter's starting point, written into T.csv
+    /// before its header (`files::estimates`).
+    pub fn start(
+        session: Arc<Session>,
+        provenance: &str,
+        estimates: &Estimates,
+        status: Arc<Status>,
+    ) -> io::Result<Self> {
         let (tx, rx) = sync_channel(RECORD_CHANNEL);
         let dir = session.base().to_path_buf();
-        let provenance = provenance.to_string();
+        let provenance = Provenance {
+            line: provenance.to_string(),
+            estimates: crate::files::estimates::format_line(estimates),
+        };
         let thread = {
             let status = status.clone();
             std::thread::Builder::new()
@@ -121,15 +135,23 @@ struct Files {
     tracker: TrackerWriter<RecordingFile>,
 }
 
+/// What heads the files: a provenance line in both, the filter's starting
+/// estimates in T.csv.
+struct Provenance {
+    line: String,
+    estimates: String,
+}
+
 impl Files {
-    fn open(session: &Session, provenance: &str) -> io::Result<Self> {
+    fn open(session: &Session, provenance: &Provenance) -> io::Result<Self> {
         let dir = session.dir()?;
         let file = |name: &str| -> io::Result<RecordingFile> {
             let mut f = RecordingFile::create(&dir, name)?;
-            writeln!(f, "# {provenance}")?;
+            writeln!(f, "# {}", provenance.line)?;
             Ok(f)
         };
-        let (a, t) = (file("A.csv")?, file("T.csv")?);
+        let (a, mut t) = (file("A.csv")?, file("T.csv")?);
+        writeln!(t, "{}", provenance.estimates)?;
         Ok(Self {
             ahrs: AhrsWriter::new(a.clone())?,
             tracker: TrackerWriter::new(t.clone())?,
@@ -155,7 +177,7 @@ impl Files {
 fn write_rows(
     rx: Receiver<Row>,
     session: &Session,
-    provenance: &str,
+    provenance: &Provenance,
     status: &Status,
 ) -> io::Result<()> {
     let mut health = WriterHealth::new("recording", &status.metrics.record[RECORD_FUSED]);
@@ -186,6 +208,12 @@ fn write_rows(
                     let (file, written) = match row {
                         Row::Ahrs(s) => (&f.a, f.a.has_room().then(|| f.ahrs.write(&s))),
                         Row::Tracker(r) => (&f.t, f.t.has_room().then(|| f.tracker.write(&r))),
+                        Row::Estimates(e) => (
+                            &f.t,
+                            f.t.has_room().then(|| {
+                                f.tracker.comment(&crate::files::estimates::format_line(&e))
+                            }),
+                        ),
                     };
                     match written {
                         Some(Ok(())) => file.note_row(),

@@ -9,7 +9,7 @@ use std::fmt::Write as _;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU8, AtomicU64, Ordering::Relaxed};
 
-use crate::core::engine::{EngineStats, FusedState, Mode};
+use crate::core::engine::{EngineStats, Estimates, FusedState, Mode};
 use crate::core::rewind::RewindStats;
 use crate::core::time::Timestamp;
 
@@ -106,6 +106,11 @@ pub struct RecordMetrics {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Snapshot {
     pub state: Option<FusedState>,
+    /// What the filter has found about the installation (`None` before
+    /// the first fix), and the tracker latency the time stamps already had
+    /// subtracted (`tracker.latency_ms`), ms.
+    pub estimates: Option<Estimates>,
+    pub latency_subtracted_ms: f64,
     /// Device time of the AHRS sample behind `state` (simulator truth).
     pub ahrs_device_t: Option<Timestamp>,
     pub engine: EngineStats,
@@ -216,6 +221,9 @@ pub fn status_line(
             }
         );
     }
+    if let Some(x) = &snap.estimates {
+        let _ = write!(line, " | {}", estimates_text(x, snap.latency_subtracted_ms));
+    }
     let e = &snap.engine;
     if e.fixes_rejected + e.reports_late + snap.rewind.rewinds > 0 {
         let _ = write!(
@@ -228,4 +236,42 @@ pub fn status_line(
         let _ = write!(line, " | error vs truth {:.3} mm", err * 1e3);
     }
     line
+}
+
+/// The time offset's 1 sigma beyond which the status line says the latency
+/// estimate is still settling, s: at 1.5 m/s, 0.1 mm of carried fix.
+pub const LATENCY_SETTLED_SIGMA_S: f64 = 70e-6;
+
+/// The filter's estimates for the status line: the tracker latency (what
+/// was subtracted plus the estimated offset), the AHRS heading error and
+/// the accelerometer noise in use.
+pub fn estimates_text(x: &Estimates, latency_subtracted_ms: f64) -> String {
+    let mut s = String::with_capacity(100);
+    if x.time_offset_estimated {
+        let _ = write!(
+            s,
+            "latency {:.2} ms +-{:.2}{}",
+            latency_subtracted_ms + x.time_offset_s * 1e3,
+            x.time_offset_sigma_s * 1e3,
+            if x.time_offset_sigma_s > LATENCY_SETTLED_SIGMA_S {
+                " (settling)"
+            } else {
+                ""
+            }
+        );
+    } else {
+        let _ = write!(
+            s,
+            "latency {:.2} ms (held)",
+            latency_subtracted_ms + x.time_offset_s * 1e3
+        );
+    }
+    let _ = write!(
+        s,
+        " heading error {:+.2} deg +-{:.2} accel noise {:.0} ug/rtHz",
+        x.heading_error_rad.to_degrees(),
+        x.heading_sigma_rad.to_degrees(),
+        x.accel_noise_density / (1e-6 * crate::config::STANDARD_GRAVITY)
+    );
+    s
 }

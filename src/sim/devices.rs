@@ -736,6 +736,9 @@ pub fn configured_scenario(cfg: &SimulatorConfig) -> Result<Scenario, String> {
     if let Some(r) = cfg.tracker_rate_hz {
         scenario.sensors.tracker_rate_hz = r;
     }
+    if cfg.tracker_latency_ms > 0.0 {
+        scenario.imperfections.tracker_latency_s = cfg.tracker_latency_ms * 1e-3;
+    }
     Ok(scenario)
 }
 
@@ -1599,6 +1602,7 @@ mod tests {
             seed: 4,
             ahrs_rate_hz: Some(50.0),
             tracker_rate_hz: None,
+            tracker_latency_ms: 0.0,
             looping: false,
         };
         let s = configured_scenario(&cfg).unwrap();

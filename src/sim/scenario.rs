@@ -183,15 +183,16 @@ impl Imperfections {
     }
 
     /// What the `installation` scenario has: 8 ms of tracker latency, a
-    /// heading that wanders 1 deg (30 s) with two 2 deg steps, vibration
-    /// of 10 mg rms at 5 ms (about 5 times the stated noise density below
-    /// a few hertz), 0.4 % scale and 0.15 deg axis errors.
+    /// heading that wanders 1 deg (30 s) with three 2 deg steps (each while
+    /// the beam is visible, as a motor starting near the unit would), vibration
+    /// of 3 mg rms correlated over 5 ms (several times the stated noise density
+    /// below a few hertz), 0.4 % scale and 0.15 deg axis errors.
     pub fn installation() -> Self {
         Self {
             tracker_latency_s: 0.008,
             heading_wander_deg: 1.0,
-            heading_steps: vec![(95.0, 2.0), (122.0, -2.0), (215.0, 2.0)],
-            vibration_mg: 10.0,
+            heading_steps: vec![(95.0, 2.0), (215.0, -2.0), (275.0, 2.0)],
+            vibration_mg: 3.0,
             accel_scale_error: 0.004,
             accel_axis_error_deg: 0.15,
             ..Self::none()
