@@ -1,6 +1,9 @@
 //! The fusion step alone: one AHRS sample (with the tracker reports due by
 //! its time) through the engine, on the realistic AGV scenario with its
-//! occlusions. Target: 500 ns per AHRS sample or less.
+//! occlusions: its ideal config (latency known, heading stable) and the
+//! `installation` scenario's (everything the config does not state
+//! estimated: latency, heading error, accelerometer noise). Target:
+//! 500 ns per AHRS sample or less.
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;
@@ -18,25 +21,27 @@ fn engine_config(s: &Scenario) -> trackfuse::core::engine::EngineConfig {
 }
 
 fn fusion_step(c: &mut Criterion) {
-    let s = Scenario::by_name("agv", 1).unwrap();
-    let sim = s.run();
-    let cfg = engine_config(&s);
     let mut group = c.benchmark_group("fusion");
-    group.throughput(Throughput::Elements(sim.ahrs.len() as u64));
     group.sample_size(20);
-    group.bench_function("engine_agv_330s_200Hz", |b| {
-        b.iter(|| {
-            let mut engine = Engine::new(cfg.clone());
-            let mut ti = 0;
-            for a in &sim.ahrs {
-                while ti < sim.tracker.len() && sim.tracker[ti].t <= a.t {
-                    let _ = engine.on_tracker(sim.tracker[ti]);
-                    ti += 1;
+    for name in ["agv", "installation"] {
+        let s = Scenario::by_name(name, 1).unwrap();
+        let sim = s.run();
+        let cfg = engine_config(&s);
+        group.throughput(Throughput::Elements(sim.ahrs.len() as u64));
+        group.bench_function(format!("engine_{name}_330s_200Hz"), |b| {
+            b.iter(|| {
+                let mut engine = Engine::new(cfg.clone());
+                let mut ti = 0;
+                for a in &sim.ahrs {
+                    while ti < sim.tracker.len() && sim.tracker[ti].t <= a.t {
+                        let _ = engine.on_tracker(sim.tracker[ti]);
+                        ti += 1;
+                    }
+                    black_box(engine.on_ahrs(*a).unwrap());
                 }
-                black_box(engine.on_ahrs(*a).unwrap());
-            }
-        })
-    });
+            })
+        });
+    }
     group.finish();
 }
 
