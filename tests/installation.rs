@@ -211,14 +211,15 @@ fn an_unknown_latency_of_either_sign_is_found() {
             rms_ratio.push(ev.tracker_rms / zero_case.0);
             dr_ratio.push(dr / zero_case.1);
             println!(
-                "seed {seed}, offset {:+5.1} ms: after 20 s of motion {:+.2} ms (1 sigma {:.2}), at the end {:+.3} ms ({:.3}); tracker-mode RMS {:.0} um, dead-reckoning median {:.1} mm",
+                "seed {seed}, offset {:+5.1} ms: after 20 s of motion {:+.2} ms (1 sigma {:.2}), at the end {:+.3} ms ({:.3}); tracker-mode RMS {:.0} um, dead-reckoning median {:.1} mm; accelerometer noise in use {:.0} ug/sqrt(Hz)",
                 truth * 1e3,
                 (o20 - truth) * 1e3,
                 s20 * 1e3,
                 (o_end - truth) * 1e3,
                 s_end * 1e3,
                 ev.tracker_rms * 1e6,
-                dr * 1e3
+                dr * 1e3,
+                ev.estimates.last().map_or(0.0, |e| e.1.accel_noise_density) / 9.80665e-6
             );
         }
     }
