@@ -664,6 +664,32 @@ mod tests {
     }
 
     #[test]
+    fn the_attitude_correction_is_an_exact_rotation() {
+        let mut f = ErrorStateFilter::new(
+            noise(),
+            TimeOffsetModel::frozen(0.0),
+            Vector3::repeat(1e-10),
+        );
+        let psi = Vector3::new(0.01, -0.02, 6f64.to_radians());
+        f.set_psi(psi);
+        assert_eq!(f.psi(), psi);
+        let v = Vector3::new(0.12, 0.25, 0.9);
+        let c = f.correct_vector(&v);
+        // Its length is kept (the first order I - [psi x] stretches a
+        // 0.3 m lever arm by a millimetre at 6 deg) ...
+        assert!(
+            (c.norm() - v.norm()).abs() < 1e-15,
+            "{}",
+            c.norm() - v.norm()
+        );
+        // ... and it agrees with the first order to first order.
+        assert!((c - (v - psi.cross(&v))).norm() < 0.02 * v.norm());
+        let m = f.corrected(&Matrix3::identity());
+        assert!((m.transpose() * m - Matrix3::identity()).amax() < 1e-15);
+        assert!((m * v - c).amax() < 1e-15);
+    }
+
+    #[test]
     fn structured_propagation_matches_dense() {
         let mut f = ErrorStateFilter::new(noise(), offset(), Vector3::repeat(1e-9));
         f.cov = random_spd(7);

@@ -511,4 +511,35 @@ mod tests {
         assert_eq!(t, 0.0);
         assert!(s > 0.0099, "{s}");
     }
+
+    #[test]
+    fn standing_still_the_offset_is_held_while_the_nuisances_learn() {
+        let mut est = run(0.006, 0.0, 60.0);
+        let (t0, s0) = est.estimate();
+        // After a 2.5 s gap (the nodes start over) the vehicle stands;
+        // the inertial chain drifts by a small constant acceleration error,
+        // which the tilt and bias nuisances learn and which, through their
+        // correlation with it, would move the offset (it does without the
+        // hold: by 0.7 us in the first triple, its sigma shrinking).
+        let c = 2e-5;
+        let used_before = est.counts().0;
+        for k in 0..30i64 {
+            let dt = k as f64;
+            let fix = FixSample {
+                t: Timestamp(62_500_000_000 + k * 1_000_000_000),
+                z: Vector3::new(1.0, 2.0, 0.0),
+                p_inertial: Vector3::new(1.0 + 0.5 * c * dt * dt, 2.0, 0.0),
+                v_inertial: Vector3::new(c * dt, 0.0, 0.0),
+                fix_var: 1e-10,
+                accel_density: 1e-4,
+            };
+            est.on_fix(&fix);
+            let a = Vector3::new(c, 0.0, 0.0);
+            est.advance(1.0, &Matrix3::identity(), &a, &a);
+            assert_eq!(est.estimate().0, t0);
+        }
+        // The triples were used (the nuisances learned), not refused.
+        assert!(est.counts().0 >= used_before + 20, "{:?}", est.counts());
+        assert!(est.estimate().1 >= 0.999 * s0);
+    }
 }
