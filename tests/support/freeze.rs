@@ -30,22 +30,30 @@ pub fn threads_named(pid: u32, name: &str) -> Vec<i32> {
 }
 
 /// Stops the threads of `pid` with these names; panics when one is not
-/// there or cannot be stopped.
-pub fn freeze(pid: u32, names: &[&str]) -> Frozen {
+/// there. `Err` when this machine does not let a parent trace its child
+/// (a container whose seccomp profile or a Yama `ptrace_scope` of 2 or 3
+/// forbids it): the caller then says so and tests what it can without.
+pub fn freeze(pid: u32, names: &[&str]) -> Result<Frozen, String> {
     let mut frozen = Frozen { tids: Vec::new() };
     for name in names {
         let tids = threads_named(pid, name);
         assert!(!tids.is_empty(), "no thread {name:?} in process {pid}");
         for tid in tids {
             let tid = Pid::from_raw(tid);
-            ptrace::seize(tid, ptrace::Options::empty()).expect("PTRACE_SEIZE");
+            match ptrace::seize(tid, ptrace::Options::empty()) {
+                Ok(()) => {}
+                Err(e @ (nix::errno::Errno::EPERM | nix::errno::Errno::EACCES)) => {
+                    return Err(format!("PTRACE_SEIZE of thread {tid} refused: {e}"));
+                }
+                Err(e) => panic!("PTRACE_SEIZE of thread {tid}: {e}"),
+            }
             frozen.tids.push(tid);
             ptrace::interrupt(tid).expect("PTRACE_INTERRUPT");
             // The stop is reported like a child's: wait for it.
             waitpid(tid, Some(WaitPidFlag::__WALL)).expect("the thread stops");
         }
     }
-    frozen
+    Ok(frozen)
 }
 
 impl Drop for Frozen {
