@@ -150,17 +150,24 @@ fn an_unstated_tracker_latency_is_found_live() {
     assert!((last.0 - 8.0).abs() < 3.0 * last.1 + 0.5, "{estimates:?}");
     // Tracker mode against truth, live and replayed.
     let index = SampleIndex::new(devices.played());
-    let live: Vec<f64> = telegrams
+    // Each live tracker-mode error, and whether it is within 3 sigma of
+    // what the telegram claims (sigma_m per axis, root-sum-squared).
+    let live_and_covered: Vec<(f64, bool)> = telegrams
         .iter()
         .filter(|r| r.telegram.mode == Mode::Tracker && !r.telegram.flags.ahrs_stale)
         .filter_map(|r| {
             let p = index.at(r.telegram.time_unix_ns)?;
             let truth = devices.truth_at_device_time(p.device_t_s)?;
             (truth.t_s > 20.0).then(|| {
-                (nalgebra::Vector3::from(r.telegram.position_m) - truth.reflector_n).norm()
+                let e = (nalgebra::Vector3::from(r.telegram.position_m) - truth.reflector_n).norm();
+                let s = nalgebra::Vector3::from(r.telegram.sigma_m.map(f64::from)).norm();
+                (e, e <= 3.0 * s)
             })
         })
         .collect();
+    let live: Vec<f64> = live_and_covered.iter().map(|x| x.0).collect();
+    let covered = live_and_covered.iter().filter(|x| x.1).count() as f64
+        / live_and_covered.len().max(1) as f64;
     let (offline, _, _) =
         support::run_engine(support::engine_config(&scenario), devices.simulation());
     let replayed: Vec<f64> = offline
@@ -171,13 +178,23 @@ fn an_unstated_tracker_latency_is_found_live() {
         .collect();
     let (m_live, m_replay) = (support::median(live.clone()), support::median(replayed));
     println!(
-        "tracker mode after 20 s: live median {:.0} um ({} telegrams), replayed {:.0} um",
+        "tracker mode after 20 s: live median {:.0} um ({} telegrams, {:.1} % within 3 sigma), replayed {:.0} um",
         m_live * 1e6,
         live.len(),
+        covered * 100.0,
         m_replay * 1e6
     );
     assert!(live.len() > 1000, "{}", live.len());
-    assert!(m_live < 1.5 * m_replay + 150e-6, "{m_live} vs {m_replay}");
+    // Live and replayed differ by where each offset estimate has got to
+    // (the live fixes arrive with the link's own latency, and the live
+    // estimate is still settling): at 1.5 m/s, up to the speed times the
+    // estimate's sigma. The claimed sigma covers the live error.
+    let allowance = 1.5 * last.1 * 1e-3;
+    assert!(
+        m_live < 1.5 * m_replay + allowance,
+        "{m_live} vs {m_replay} (+{allowance})"
+    );
+    assert!(covered > 0.95, "{covered}");
     let (status, _) = daemon.stop();
     assert!(status.success(), "{status:?}");
 }
