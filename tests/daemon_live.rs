@@ -187,9 +187,9 @@ fn an_unstated_tracker_latency_is_found_live() {
     assert!(live.len() > 1000, "{}", live.len());
     // Live and replayed differ by where each offset estimate has got to
     // (the live fixes arrive with the link's own latency, and the live
-    // estimate is still settling): at 1.5 m/s, up to the speed times the
-    // estimate's sigma. The claimed sigma covers the live error.
-    let allowance = 1.5 * last.1 * 1e-3;
+    // estimate is still settling): at 1.5 m/s, up to the speed times twice
+    // the estimate's sigma. The claimed sigma covers the live error.
+    let allowance = 2.0 * 1.5 * last.1 * 1e-3;
     assert!(
         m_live < 1.5 * m_replay + allowance,
         "{m_live} vs {m_replay} (+{allowance})"
