@@ -845,17 +845,15 @@ fn rate_hz_limits_each_subscriber() {
             .count() as f64
             / spacings.len() as f64;
         println!(
-            "rate_hz 50, 200 Hz AHRS, subscriber {name}: {} telegrams, {rate:.1}/s by telegram time, per second {per_second:?}, spacing min {min_ms:.3} ms / median {:.3} ms / max {:.3} ms, {:.0} % within 1 ms of 20 ms",
+            "rate_hz 50, 200 Hz AHRS, subscriber {name}: {} telegrams, {rate:.1}/s by telegram time, per second {per_second:?}, spacing min {min_ms:.3} ms / median {:.3} ms / max {:.3} ms, {:.0} % at 20 ms (the rest 25 ms or more)",
             t.len(),
             support::median(spacings.clone()),
             spacings.last().unwrap(),
             share_at_period * 100.0
         );
-        // The schedule's grid (docs/udp-output.md, "Rate"): each
-        // telegram is the estimate nearest to its nominal time, so a
-        // spacing differs from the period by the samples' jitter, and by
-        // less than one AHRS interval (5 ms) at worst.
-        let floor_ms = period_ms - 5.0;
+        // The schedule's slack: half an AHRS interval, at most 2 % of the
+        // period (docs/udp-output.md, "Rate").
+        let floor_ms = period_ms * 0.98;
         let short = spacings.iter().filter(|s| **s < period_ms).count();
         println!(
             "  subscriber {name}: {short} of {} spacings below {period_ms:.1} ms (floor {floor_ms:.1} ms)",
@@ -868,10 +866,10 @@ fn rate_hz_limits_each_subscriber() {
             (rate_hz - 5.0..=rate_hz + 5.0).contains(&rate),
             "subscriber {name}: {rate} telegrams/s at rate_hz {rate_hz}"
         );
-        // At most rate_hz on average (above), each telegram within half an
-        // AHRS interval of its nominal time.
+        // INTERFACES.md 4a: a telegram "when at least 1/rate_hz has passed
+        // since its last one", with the schedule's slack of at most 2 %.
         assert!(
-            min_ms > period_ms - 5.0,
+            min_ms >= period_ms * 0.98 - 1e-6,
             "subscriber {name}: telegrams {min_ms} ms apart by telegram time at rate_hz {rate_hz} ({short} spacings below {period_ms} ms)",
         );
     }

@@ -292,9 +292,6 @@ struct Destination {
     /// Sequence number of the next telegram.
     sequence: u32,
     last_sent: Option<Timestamp>,
-    /// The nominal time of the next telegram: the last one's plus
-    /// `1 / rate_hz` (the rate schedule's grid; `None` before the first).
-    due_at: Option<Timestamp>,
     /// Mode of the last telegram sent here (for bit 0).
     last_mode: Option<Mode>,
     /// The position jumped (see [`SubscriptionTable::note_jump`]) since the
@@ -318,7 +315,6 @@ impl Destination {
             expires,
             sequence: 0,
             last_sent: None,
-            due_at: None,
             last_mode: None,
             jumped: false,
             session: 0,
@@ -328,22 +324,9 @@ impl Destination {
         }
     }
 
-    fn is_due(&self, now: Timestamp, slack_ns: i64) -> bool {
-        self.due_at
-            .is_none_or(|t| now.0.saturating_add(slack_ns) >= t.0)
-    }
-
-    /// Records a telegram sent at `now`: the next one is due a period
-    /// after this one's nominal time, so that the grid does not slip by
-    /// the jitter of the estimates' times; after a gap (this one more than
-    /// half a period late) the grid starts again from `now`.
-    fn sent(&mut self, now: Timestamp, period_ns: i64) {
-        let grid = self
-            .due_at
-            .filter(|t| now.0.saturating_sub(t.0) < period_ns / 2)
-            .unwrap_or(now);
-        self.last_sent = Some(now);
-        self.due_at = Some(Timestamp(grid.0.saturating_add(period_ns)));
+    fn is_due(&self, now: Timestamp, period_ns: i64) -> bool {
+        self.last_sent
+            .is_none_or(|t| now.0.saturating_sub(t.0) >= period_ns)
     }
 }
 
@@ -478,8 +461,8 @@ pub struct SubscriptionTable {
 }
 
 /// The slack of [`SubscriptionTable::due_with_slack`] is at most the
-/// period divided by this (half a period).
-pub const MAX_SLACK_DIVISOR: i64 = 2;
+/// period divided by this (2 %).
+pub const MAX_SLACK_DIVISOR: i64 = 50;
 
 /// The spacing, ns, that keeps telegrams at least `1 / rate_hz` apart
 /// (rounded up to the nanosecond so it never comes out shorter); `None`
@@ -868,10 +851,9 @@ impl SubscriptionTable {
     }
 
     /// The destinations due a telegram at `now`: those never sent to, and
-    /// those whose nominal time (the last telegram's nominal time plus
-    /// `1 / rate_hz`) has come. `mode` is the mode of the telegram about to
-    /// be sent (after [`PoseTelegram::from_state`], which may demote to
-    /// mode 0).
+    /// those whose last telegram is at least `1 / rate_hz` old. `mode` is
+    /// the mode of the telegram about to be sent (after
+    /// [`PoseTelegram::from_state`], which may demote to mode 0).
     ///
     /// Each item the iterator yields is a telegram sent: the destination's
     /// sequence number advances and its send time and mode are recorded.
@@ -881,19 +863,16 @@ impl SubscriptionTable {
         self.due_with_slack(now, rate_hz, 0, mode)
     }
 
-    /// As [`Self::due`], but a destination is also due `slack_ns` before
-    /// its nominal time, the slack clamped to [0, half the period]. The
-    /// daemon passes half the interval between the estimate and the one
-    /// before, so the estimate nearest to each nominal time is the one
-    /// sent. The nominal times advance by exactly `1 / rate_hz` per
-    /// telegram whatever the jitter of the estimates' times, so the rate
-    /// is met on average exactly (never above `rate_hz`, never above the
-    /// estimates' rate), and at `rate_hz` equal to the AHRS rate every
-    /// sample goes out. Taken to the nanosecond from the last send, "at
-    /// least 1/rate_hz" would skip to the next sample whenever the spacing
-    /// fell a hair short: 100 Hz from a 400 Hz AHRS would come out anywhere
-    /// between 80 and 100 Hz, and 200 Hz from a 200 Hz AHRS with +-2 %
-    /// jitter at 175.
+    /// As [`Self::due`], but a destination is also due when its last
+    /// telegram is `1 / rate_hz - slack_ns` old, the slack clamped to
+    /// [0, 2 % of the period]. The daemon passes half the interval between
+    /// the estimate and the one before, so the estimate nearest to each
+    /// nominal send time is the one sent and a rate that divides the AHRS
+    /// rate is met exactly although sample times jitter: taken to the
+    /// nanosecond, "at least 1/rate_hz" would skip to the next sample
+    /// whenever the spacing fell a hair short, and 100 Hz from a 400 Hz
+    /// AHRS would come out anywhere between 80 and 100 Hz. The clamp keeps
+    /// every spacing within 2 % of `1 / rate_hz`.
     pub fn due_with_slack(
         &mut self,
         now: Timestamp,
@@ -902,11 +881,9 @@ impl SubscriptionTable {
         mode: Mode,
     ) -> Due<'_> {
         self.expire(now);
-        let period_ns = period_ns(rate_hz);
-        let slack_ns = period_ns.map_or(0, |p| slack_ns.clamp(0, p / MAX_SLACK_DIVISOR));
+        let period_ns = period_ns(rate_hz).map(|p| p - slack_ns.clamp(0, p / MAX_SLACK_DIVISOR));
         Due {
             period_ns,
-            slack_ns,
             table: self,
             next: 0,
             now,
@@ -1002,10 +979,10 @@ impl SubscriptionTable {
     /// past when one is due now), for the timer that keeps the stream going
     /// while the AHRS is silent; `None` with no destinations or no rate.
     pub fn next_due(&self, rate_hz: f64) -> Option<Timestamp> {
-        period_ns(rate_hz)?;
+        let period = period_ns(rate_hz)?;
         self.slots
             .iter()
-            .map(|d| d.due_at.map_or(i64::MIN, |t| t.0))
+            .map(|d| d.last_sent.map_or(i64::MIN, |t| t.0.saturating_add(period)))
             .min()
             .map(Timestamp)
     }
@@ -1018,7 +995,6 @@ pub struct Due<'a> {
     next: usize,
     now: Timestamp,
     period_ns: Option<i64>,
-    slack_ns: i64,
     mode: Mode,
 }
 
@@ -1030,7 +1006,7 @@ impl Iterator for Due<'_> {
         while self.next < self.table.slots.len() {
             let d = &mut self.table.slots[self.next];
             self.next += 1;
-            if !d.is_due(self.now, self.slack_ns) {
+            if !d.is_due(self.now, period) {
                 continue;
             }
             let after_loss = matches!(d.last_mode, Some(Mode::Invalid | Mode::DeadReckoning));
@@ -1042,7 +1018,7 @@ impl Iterator for Due<'_> {
                 session: d.session,
             };
             d.sequence = d.sequence.wrapping_add(1);
-            d.sent(self.now, period);
+            d.last_sent = Some(self.now);
             d.last_mode = Some(self.mode);
             d.jumped = false;
             self.table.counters.telegrams += 1;
@@ -1545,13 +1521,14 @@ mod tests {
 
     #[test]
     fn half_an_interval_of_slack_meets_the_rate_despite_jitter() {
-        // Estimates with +-80 us of jitter: the strict minimum since the
-        // last send skips a sample whenever one is a little early; the
-        // nominal grid with half an estimate interval of slack sends the
-        // estimate nearest to each nominal time.
+        // 400 Hz estimates with +-80 us of jitter, asking for 100 Hz: the
+        // strict minimum skips to the fifth sample whenever the fourth is a
+        // little early; half an estimate interval of slack (at most 2 % of
+        // the period) sends every fourth, never closer than 98 % of the
+        // period.
         let jitter = |k: i64| ((k * 7919) % 161 - 80) * 1_000; // +-80 us
-        let run = |interval: i64, rate: f64, slack: bool| {
-            let times: Vec<i64> = (0..4000).map(|k| k * interval + jitter(k)).collect();
+        let times: Vec<i64> = (0..4000).map(|k| k * 2_500_000 + jitter(k)).collect();
+        let run = |slack: bool| {
             let mut t = SubscriptionTable::new(&config(4, 100.0, &["192.0.2.1:1"]), KEY);
             let mut sends = Vec::new();
             for (i, &now) in times.iter().enumerate() {
@@ -1560,7 +1537,7 @@ mod tests {
                 } else {
                     0
                 };
-                if t.due_with_slack(Timestamp(now), rate, s, Mode::Tracker)
+                if t.due_with_slack(Timestamp(now), 100.0, s, Mode::Tracker)
                     .next()
                     .is_some()
                 {
@@ -1569,47 +1546,28 @@ mod tests {
             }
             sends
         };
-        // 100 Hz from 400 Hz (10 s): every fourth, 10 ms +- the jitter.
-        let strict = run(2_500_000, 100.0, false);
-        let slack = run(2_500_000, 100.0, true);
+        let strict = run(false);
+        let slack = run(true);
+        // 10 s of estimates.
         assert_eq!(slack.len(), 1000);
-        assert!(
-            slack
-                .windows(2)
-                .all(|w| (w[1] - w[0] - 10 * MS).abs() <= 160_000)
-        );
-        // Without the slack the grid still holds the rate here (an early
-        // estimate would hand its turn to the next one, 2.5 ms late, but
-        // the grid starts at the first, which no later one precedes).
-        assert_eq!(strict.len(), 1000);
-        // 200 Hz from 200 Hz (20 s): every sample.
-        let every = run(5 * MS, 200.0, true);
-        assert_eq!(every.len(), 4000);
-        // 150 Hz from 400 Hz: 150 a second on average (not 133, the next
-        // rate that divides 400), never two on one estimate.
-        let uneven = run(2_500_000, 150.0, true);
-        assert!((1499..=1501).contains(&uneven.len()), "{}", uneven.len());
-        assert!(uneven.windows(2).all(|w| w[1] - w[0] >= 2 * MS));
-        // The slack is clamped to half the period.
+        assert!(slack.windows(2).all(|w| w[1] - w[0] >= 10 * MS - 200_000));
+        assert!(strict.len() < 900, "{}", strict.len());
+        assert!(strict.windows(2).all(|w| w[1] - w[0] >= 10 * MS));
+        // The slack is clamped to 2 % of the period.
         let mut t = SubscriptionTable::new(&config(4, 100.0, &["192.0.2.1:1"]), KEY);
         assert_eq!(t.due(Timestamp(0), 100.0, Mode::Tracker).count(), 1);
-        let early = Timestamp(5 * MS - 1);
+        let early = Timestamp(9_800_000 - 1);
         assert_eq!(
             t.due_with_slack(early, 100.0, i64::MAX, Mode::Tracker)
                 .count(),
             0
         );
-        let edge = Timestamp(5 * MS);
+        let edge = Timestamp(9_800_000);
         assert_eq!(
             t.due_with_slack(edge, 100.0, i64::MAX, Mode::Tracker)
                 .count(),
             1
         );
-        // That send is on the grid's nominal 10 ms: the next is due at 20.
-        assert_eq!(t.next_due(100.0), Some(Timestamp(20 * MS)));
-        // After a gap the grid starts again from the late send.
-        assert_eq!(t.due(Timestamp(57 * MS), 100.0, Mode::Tracker).count(), 1);
-        assert_eq!(t.next_due(100.0), Some(Timestamp(67 * MS)));
     }
 
     #[test]
@@ -2230,8 +2188,7 @@ mod tests {
     struct ModelDest {
         expires: Option<i64>,
         seq: u32,
-        /// The nominal time of the next telegram.
-        due_at: Option<i64>,
+        last_sent: Option<i64>,
         last_mode: Option<u8>,
         jumped: bool,
     }
@@ -2255,7 +2212,7 @@ mod tests {
             let statics = [addr("192.0.2.1:6"), addr("239.0.0.1:7")];
             let mut model: HashMap<SocketAddr, ModelDest> = statics
                 .iter()
-                .map(|&a| (a, ModelDest { expires: None, seq: 0, due_at: None, last_mode: None, jumped: false }))
+                .map(|&a| (a, ModelDest { expires: None, seq: 0, last_sent: None, last_mode: None, jumped: false }))
                 .collect();
             let mut now: i64 = 5 * S;
             for step in steps {
@@ -2300,7 +2257,7 @@ mod tests {
                             model.get_mut(&src).unwrap().expires = Some(now + LEASE);
                             Event::Renewed
                         } else if sub {
-                            model.insert(src, ModelDest { expires: Some(now + LEASE), seq: 0, due_at: None, last_mode: None, jumped: false });
+                            model.insert(src, ModelDest { expires: Some(now + LEASE), seq: 0, last_sent: None, last_mode: None, jumped: false });
                             Event::Subscribed
                         } else {
                             model.remove(&src);
@@ -2319,7 +2276,7 @@ mod tests {
                         let period = 10 * MS;
                         let mut expected: Vec<Dispatch> = Vec::new();
                         for (&a, d) in model.iter_mut() {
-                            if d.due_at.is_none_or(|t| now >= t) {
+                            if d.last_sent.is_none_or(|l| now - l >= period) {
                                 let lost = matches!(d.last_mode, Some(0 | 2));
                                 expected.push(Dispatch {
                                     addr: a,
@@ -2328,8 +2285,7 @@ mod tests {
                                     session: 0,
                                 });
                                 d.seq += 1;
-                                let grid = d.due_at.filter(|&t| now - t < period / 2).unwrap_or(now);
-                                d.due_at = Some(grid + period);
+                                d.last_sent = Some(now);
                                 d.last_mode = Some(code);
                                 d.jumped = false;
                             }
