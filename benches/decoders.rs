@@ -6,12 +6,12 @@
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use nalgebra::Vector3;
 use std::hint::black_box;
-use trackfuse::config::AhrsProtocol;
-use trackfuse::core::conventions::Euler;
-use trackfuse::core::engine::AhrsSample;
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::device::{AhrsDecoder, AhrsEncoder, MAX_DEVICE_FRAME};
-use trackfuse::protocol::emscon::{
+use trackfuse_core::conventions::Euler;
+use trackfuse_core::samples::AhrsSample;
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::device::AhrsProtocol;
+use trackfuse_protocol::device::{AhrsDecoder, AhrsEncoder, MAX_DEVICE_FRAME};
+use trackfuse_protocol::emscon::{
     EmsconDecoder, MeasValue, MultiMeasHeader, encode_multi_meas_result,
 };
 

@@ -7,10 +7,10 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;
-use trackfuse::core::engine::Engine;
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::engine::Engine;
 
-fn engine_config(s: &Scenario) -> trackfuse::core::engine::EngineConfig {
+fn engine_config(s: &Scenario) -> trackfuse_core::engine::EngineConfig {
     let dir = std::env::temp_dir().join(format!("trackfuse-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("config.toml");

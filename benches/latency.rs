@@ -55,14 +55,15 @@ use serialport::{SerialPort as _, TTYPort};
 
 use daemon::{Daemon, free_udp_port};
 use trackfuse::client::Subscriber;
-use trackfuse::config::LengthUnit;
-use trackfuse::core::engine::{AhrsSample, Mode, TrackerReport};
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::ahrs_text::encode_ahrs_line;
-use trackfuse::protocol::auth::AuthKey;
-use trackfuse::protocol::line::MAX_LINE_LEN;
-use trackfuse::protocol::tracker_text::encode_tracker_line;
 use trackfuse::sim::scenario::{Scenario, Simulation};
+use trackfuse_core::fused::Mode;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::ahrs_text::encode_ahrs_line;
+use trackfuse_protocol::auth::AuthKey;
+use trackfuse_protocol::line::MAX_LINE_LEN;
+use trackfuse_protocol::tracker_text::LengthUnit;
+use trackfuse_protocol::tracker_text::encode_tracker_line;
 
 /// Long enough that a run with the usual settings never loops (it would
 /// still work: device time runs on, the trajectory jumps back once).

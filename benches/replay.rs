@@ -4,9 +4,9 @@
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::io::Cursor;
 use std::path::Path;
-use trackfuse::core::engine::Engine;
 use trackfuse::files::{AhrsReader, AhrsWriter, OutputWriter, TrackerReader, TrackerWriter};
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::engine::Engine;
 
 fn replay_end_to_end(c: &mut Criterion) {
     let s = Scenario::by_name("agv", 1).unwrap();

@@ -28,11 +28,12 @@ use std::net::SocketAddr;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 
-use trackfuse::config::{MAX_SUBSCRIBERS, OutputConfig};
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::auth::AuthKey;
-use trackfuse::protocol::subscriptions::{Event, SubscriptionTable};
-use trackfuse::protocol::telegram::{
+use trackfuse::config::OutputConfig;
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::auth::AuthKey;
+use trackfuse_protocol::subscriptions::MAX_SUBSCRIBERS;
+use trackfuse_protocol::subscriptions::{Event, SubscriptionParams, SubscriptionTable};
+use trackfuse_protocol::telegram::{
     AUTH_DATAGRAM_LEN, AuthDatagram, Cookie, CookieReply, DATAGRAM_LEN, Datagram, Flags, Op,
     PoseTelegram, RequestId, SubscriptionRequest,
 };
@@ -68,7 +69,7 @@ fn table(n: usize, key: Option<&AuthKey>) -> (SubscriptionTable, Vec<Holder>) {
         auth_key: key.cloned(),
         ..config()
     };
-    let mut t = SubscriptionTable::new(&cfg, [7; 16]);
+    let mut t = SubscriptionTable::new(&SubscriptionParams::from(&cfg), [7; 16]);
     let now = Timestamp(1_000_000_000);
     let mut holders = Vec::with_capacity(n);
     for k in 0..n {
@@ -196,7 +197,7 @@ fn per_datagram(c: &mut Criterion) {
 fn telegram(c: &mut Criterion) {
     let key = AuthKey::new([0x42; 32]);
     let mut t = PoseTelegram::invalid(Flags::default(), 7, 1_765_530_000_005_000_000, Some(0));
-    t.mode = trackfuse::core::engine::Mode::Tracker;
+    t.mode = trackfuse_core::fused::Mode::Tracker;
     t.position_m = [12.345678, -3.5, 0.75];
     t.sigma_m = [1.5e-5, 2e-5, 3e-5];
     let mut group = c.benchmark_group("telegram");

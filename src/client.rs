@@ -41,8 +41,8 @@ use std::io;
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, UdpSocket};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use crate::protocol::auth::AuthKey;
-use crate::protocol::telegram::{
+use trackfuse_protocol::auth::AuthKey;
+use trackfuse_protocol::telegram::{
     AUTH_COOKIE_MAGIC, AUTH_DATAGRAM_LEN, COOKIE_MAGIC, Cookie, CookieReply, DATAGRAM_LEN,
     Datagram, DecodeError, MalformedCounters, Op, PoseTelegram, RequestId, SubscriptionRequest,
 };
@@ -670,10 +670,10 @@ impl Subscriber {
 mod tests {
     use super::*;
     use crate::config::OutputConfig;
-    use crate::core::engine::Mode;
-    use crate::core::time::Timestamp;
-    use crate::protocol::subscriptions::{Event, SubscriptionTable};
-    use crate::protocol::telegram::{AuthDatagram, Flags, crc32};
+    use trackfuse_core::fused::Mode;
+    use trackfuse_core::time::Timestamp;
+    use trackfuse_protocol::subscriptions::{Event, SubscriptionParams, SubscriptionTable};
+    use trackfuse_protocol::telegram::{AuthDatagram, Flags, crc32};
 
     const STEP: Duration = Duration::from_secs(2);
 
@@ -747,7 +747,10 @@ mod tests {
     fn against_the_real_subscription_table() {
         let (d, daemon) = fake_daemon();
         let server = std::thread::spawn(move || {
-            let mut table = SubscriptionTable::new(&OutputConfig::default(), [3; 16]);
+            let mut table = SubscriptionTable::new(
+                &SubscriptionParams::from(&OutputConfig::default()),
+                [3; 16],
+            );
             let start = Instant::now();
             let now = || Timestamp(start.elapsed().as_nanos() as i64);
             let mut b = [0u8; 200];
@@ -1186,7 +1189,7 @@ mod tests {
                 auth_key: Some(test_key()),
                 ..OutputConfig::default()
             };
-            let mut table = SubscriptionTable::new(&output, [3; 16]);
+            let mut table = SubscriptionTable::new(&SubscriptionParams::from(&output), [3; 16]);
             let key = table.auth_key().unwrap().clone();
             let start = Instant::now();
             let now = || Timestamp(start.elapsed().as_nanos() as i64);
@@ -1245,7 +1248,8 @@ mod tests {
     fn a_keyed_client_and_a_plain_daemon_do_not_talk() {
         // The plain table refuses TFSA as malformed; a plain client refuses
         // TFPA as needing a key: neither mistakes the other's datagrams.
-        let mut plain = SubscriptionTable::new(&OutputConfig::default(), [3; 16]);
+        let mut plain =
+            SubscriptionTable::new(&SubscriptionParams::from(&OutputConfig::default()), [3; 16]);
         let mut req = [0u8; AUTH_DATAGRAM_LEN];
         SubscriptionRequest {
             op: Op::Subscribe,

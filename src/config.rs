@@ -17,28 +17,29 @@
 //! is collected and reported together, as `check-config` promises.
 
 use std::fmt;
-use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
+use std::net::{Ipv4Addr, Ipv6Addr, SocketAddr};
 use std::ops::Range;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 use toml::Spanned;
 
-use crate::core::conventions::{nearest_rotation, orthonormality_error};
-use crate::core::earth::Earth;
-use crate::core::engine::EngineConfig;
-use crate::core::filter::NoiseModel;
-use crate::core::time_offset::TimeOffsetModel;
 use crate::error::{InputError, Location};
+use trackfuse_core::conventions::{nearest_rotation, orthonormality_error};
+use trackfuse_core::earth::Earth;
+use trackfuse_core::engine::EngineConfig;
+use trackfuse_core::filter::NoiseModel;
+use trackfuse_core::mounting::Mounting;
+use trackfuse_core::time_offset::TimeOffsetModel;
+use trackfuse_protocol::device::{AhrsProtocol, TrackerProtocol};
+use trackfuse_protocol::ip_network::IpNetwork;
+use trackfuse_protocol::subscriptions::SubscriptionParams;
+use trackfuse_protocol::tracker_text::LengthUnit;
 
 /// Standard gravity g0, m/s^2: the unit behind `ug` and `mg` in the noise
 /// keys (a fixed conversion factor, not the site's gravity).
 pub const STANDARD_GRAVITY: f64 = 9.806_65;
-
-/// Largest `output.max_subscribers`: the daemon reserves its table up front.
-pub const MAX_SUBSCRIBERS: usize = 4096;
 
 /// How far from a proper rotation a matrix given in a file may be, as the
 /// largest entry of `C^T C - I` and as `|det C - 1|`. Files carry rotations
@@ -301,12 +302,20 @@ pub mod ranges {
     pub const OUTPUT_MAX_SUBSCRIBERS: KeyRange = key(
         "output.max_subscribers",
         "an integer",
-        Bounds::closed(1.0, super::MAX_SUBSCRIBERS as f64, ""),
+        Bounds::closed(
+            1.0,
+            trackfuse_protocol::subscriptions::MAX_SUBSCRIBERS as f64,
+            "",
+        ),
     );
     pub const OUTPUT_MAX_PER_HOST: KeyRange = key(
         "output.max_per_host",
         "an integer",
-        Bounds::closed(1.0, super::MAX_SUBSCRIBERS as f64, ""),
+        Bounds::closed(
+            1.0,
+            trackfuse_protocol::subscriptions::MAX_SUBSCRIBERS as f64,
+            "",
+        ),
     );
     pub const OUTPUT_MULTICAST_TTL: KeyRange = key(
         "output.multicast_ttl",
@@ -623,28 +632,53 @@ pub struct OutputConfig {
     /// The key read from `auth_key_file` when the config was loaded: with
     /// it every datagram of the stream is authenticated
     /// (docs/udp-output.md, "Authenticated telegrams").
-    pub auth_key: Option<crate::protocol::auth::AuthKey>,
+    pub auth_key: Option<trackfuse_protocol::auth::AuthKey>,
 }
 
 impl Default for OutputConfig {
     fn default() -> Self {
+        // The subscription table's keys take the table's own defaults.
+        let table = SubscriptionParams::default();
         Self {
             listen: SocketAddr::from(([0, 0, 0, 0], 7700)),
             rate_hz: 100.0,
-            lease_s: 10.0,
-            max_subscribers: 32,
-            max_per_host: 4,
-            allow: vec![IpNetwork {
-                addr: IpAddr::from([127, 0, 0, 0]),
-                prefix_len: 8,
-            }],
-            destinations: Vec::new(),
+            lease_s: table.lease_s,
+            max_subscribers: table.max_subscribers,
+            max_per_host: table.max_per_host,
+            allow: table.allow,
+            destinations: table.destinations,
             sick_destinations: Vec::new(),
             multicast_ttl: 1,
             multicast_interface: None,
             multicast_loop: true,
             auth_key_file: None,
-            auth_key: None,
+            auth_key: table.auth_key,
+        }
+    }
+}
+
+impl OutputConfig {
+    /// The table of the SICK destinations: those only, no subscribers
+    /// (the SICK message has no subscription handshake).
+    pub fn sick_table(&self) -> SubscriptionParams {
+        SubscriptionParams {
+            destinations: self.sick_destinations.clone(),
+            max_subscribers: 0,
+            ..SubscriptionParams::from(self)
+        }
+    }
+}
+
+/// The subscription table's part of `[output]`.
+impl From<&OutputConfig> for SubscriptionParams {
+    fn from(output: &OutputConfig) -> Self {
+        Self {
+            lease_s: output.lease_s,
+            max_subscribers: output.max_subscribers,
+            max_per_host: output.max_per_host,
+            allow: output.allow.clone(),
+            destinations: output.destinations.clone(),
+            auth_key: output.auth_key.clone(),
         }
     }
 }
@@ -733,293 +767,43 @@ pub struct MqttConfig {
     pub manufacturer: String,
     pub serial_number: String,
     pub map_id: String,
-    pub version: crate::vda5050::Version,
+    pub version: trackfuse_protocol::vda5050::Version,
     /// `visualization` messages per second.
     pub rate_hz: f64,
     /// Where n lies in the map frame (`map_transform = [x_m, y_m,
     /// theta_deg]`).
-    pub map_transform: crate::vda5050::MapTransform,
-}
-
-/// Tracker protocols by their config names (INTERFACES.md section 5).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum TrackerProtocol {
-    Text,
-    Emscon,
-}
-
-impl TrackerProtocol {
-    pub const ALL: [TrackerProtocol; 2] = [TrackerProtocol::Text, TrackerProtocol::Emscon];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            TrackerProtocol::Text => "text",
-            TrackerProtocol::Emscon => "emscon",
-        }
-    }
-
-    /// The protocol with this config name.
-    pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|p| p.as_str() == name)
-    }
-}
-
-impl fmt::Display for TrackerProtocol {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// AHRS protocols by their config names (INTERFACES.md section 5).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum AhrsProtocol {
-    Text,
-    XsensMtData2,
-    VectorNav,
-    WitMotion,
-}
-
-impl AhrsProtocol {
-    pub const ALL: [AhrsProtocol; 4] = [
-        AhrsProtocol::Text,
-        AhrsProtocol::XsensMtData2,
-        AhrsProtocol::VectorNav,
-        AhrsProtocol::WitMotion,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            AhrsProtocol::Text => "text",
-            AhrsProtocol::XsensMtData2 => "xsens-mtdata2",
-            AhrsProtocol::VectorNav => "vectornav",
-            AhrsProtocol::WitMotion => "witmotion",
-        }
-    }
-
-    /// The protocol with this config name.
-    pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|p| p.as_str() == name)
-    }
-
-    /// How the device's axes usually sit when nothing else is configured:
-    /// `text` rfu (b itself), Xsens flu, VectorNav frd, WIT-motion rfu (the
-    /// WT901 and JY61 datasheets; other WIT models differ).
-    pub fn default_mounting(self) -> Mounting {
-        match self {
-            AhrsProtocol::Text | AhrsProtocol::WitMotion => Mounting::Rfu,
-            AhrsProtocol::XsensMtData2 => Mounting::Flu,
-            AhrsProtocol::VectorNav => Mounting::Frd,
-        }
-    }
-}
-
-impl fmt::Display for AhrsProtocol {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// `tracker.unit`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum LengthUnit {
-    Millimetre,
-    Metre,
-}
-
-impl LengthUnit {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            LengthUnit::Millimetre => "mm",
-            LengthUnit::Metre => "m",
-        }
-    }
-
-    pub fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "mm" => Some(LengthUnit::Millimetre),
-            "m" => Some(LengthUnit::Metre),
-            _ => None,
-        }
-    }
-
-    /// Metres per unit: multiply a value in this unit by it to get metres.
-    pub fn metres_per_unit(self) -> f64 {
-        match self {
-            LengthUnit::Millimetre => 1e-3,
-            LengthUnit::Metre => 1.0,
-        }
-    }
-}
-
-/// How an AHRS sits on the vehicle: a preset or the matrix `C_s^b`
-/// (`v^b = C_s^b v^s`; its rows are the b axes written in device axes).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Mounting {
-    /// Device x right, y forward, z up: b itself.
-    Rfu,
-    /// Device x forward, y left, z up.
-    Flu,
-    /// Device x forward, y right, z down.
-    Frd,
-    /// Any proper rotation `C_s^b`.
-    Matrix(Matrix3<f64>),
-}
-
-impl Mounting {
-    pub const PRESETS: [(&'static str, Mounting); 3] = [
-        ("rfu", Mounting::Rfu),
-        ("flu", Mounting::Flu),
-        ("frd", Mounting::Frd),
-    ];
-
-    /// The value of an `ahrs.mounting` key that gives this mounting: a
-    /// quoted preset name, or the matrix by rows.
-    pub fn to_toml(&self) -> String {
-        if let Some((name, _)) = Self::PRESETS.iter().find(|(_, m)| m == self) {
-            return format!("\"{name}\"");
-        }
-        let m = self.c_s_b();
-        let row = |i: usize| format!("[{:?}, {:?}, {:?}]", m[(i, 0)], m[(i, 1)], m[(i, 2)]);
-        format!("[{}, {}, {}]", row(0), row(1), row(2))
-    }
-
-    /// A preset by name (`rfu`, `flu`, `frd`).
-    pub fn preset(name: &str) -> Option<Self> {
-        Self::PRESETS
-            .iter()
-            .find(|(n, _)| *n == name)
-            .map(|(_, m)| *m)
-    }
-
-    /// `C_s^b`.
-    pub fn c_s_b(&self) -> Matrix3<f64> {
-        match self {
-            Mounting::Rfu => Matrix3::identity(),
-            Mounting::Flu => Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0),
-            Mounting::Frd => Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0),
-            Mounting::Matrix(m) => *m,
-        }
-    }
+    pub map_transform: trackfuse_protocol::vda5050::MapTransform,
 }
 
 /// Parses what `decode --mounting` takes: a preset name, or a matrix by rows
 /// in TOML array syntax such as `[[0, -1, 0], [1, 0, 0], [0, 0, 1]]`, which
 /// must be a proper rotation (it is projected onto the nearest one).
-impl FromStr for Mounting {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let s = s.trim();
-        if let Some(m) = Mounting::preset(s) {
-            return Ok(m);
-        }
-        #[derive(Deserialize)]
-        struct Wrapper {
-            m: Vec<Vec<f64>>,
-        }
-        let rows = toml::from_str::<Wrapper>(&format!("m = {s}"))
-            .map_err(|_| {
-                format!("{s:?} is not a mounting; expected rfu, flu, frd or a 3x3 matrix by rows")
-            })?
-            .m;
-        check_rotation(&rows).map(Mounting::Matrix)
+pub fn parse_mounting(s: &str) -> Result<Mounting, String> {
+    let s = s.trim();
+    if let Some(m) = Mounting::preset(s) {
+        return Ok(m);
     }
+    #[derive(Deserialize)]
+    struct Wrapper {
+        m: Vec<Vec<f64>>,
+    }
+    let rows = toml::from_str::<Wrapper>(&format!("m = {s}"))
+        .map_err(|_| {
+            format!("{s:?} is not a mounting; expected rfu, flu, frd or a 3x3 matrix by rows")
+        })?
+        .m;
+    check_rotation(&rows).map(Mounting::Matrix)
 }
 
-/// An IP network in CIDR notation (`127.0.0.0/8`, `fd00::/8`); a bare
-/// address is a network of that one host. Host bits below the prefix are
-/// cleared, as firewall rules do (`10.1.2.3/8` is `10.0.0.0/8`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct IpNetwork {
-    addr: IpAddr,
-    prefix_len: u8,
-}
-
-impl IpNetwork {
-    /// The network containing `addr` with a `prefix_len`-bit prefix; `None`
-    /// if the prefix is longer than the address.
-    pub fn new(addr: IpAddr, prefix_len: u8) -> Option<Self> {
-        let bits = match addr {
-            IpAddr::V4(_) => 32,
-            IpAddr::V6(_) => 128,
-        };
-        if prefix_len > bits {
-            return None;
-        }
-        let addr = match addr {
-            IpAddr::V4(a) => IpAddr::V4(Ipv4Addr::from(u32::from(a) & mask_u32(prefix_len))),
-            IpAddr::V6(a) => IpAddr::V6(Ipv6Addr::from(u128::from(a) & mask_u128(prefix_len))),
-        };
-        Some(Self { addr, prefix_len })
+/// The value of an `ahrs.mounting` key that gives this mounting: a quoted
+/// preset name, or the matrix by rows.
+pub fn mounting_toml(mounting: &Mounting) -> String {
+    if let Some((name, _)) = Mounting::PRESETS.iter().find(|(_, m)| m == mounting) {
+        return format!("\"{name}\"");
     }
-
-    pub fn addr(&self) -> IpAddr {
-        self.addr
-    }
-
-    pub fn prefix_len(&self) -> u8 {
-        self.prefix_len
-    }
-
-    /// Whether `ip` is in the network. An IPv4-mapped IPv6 address
-    /// (`::ffff:a.b.c.d`, what a dual-stack socket reports for an IPv4
-    /// peer) matches the IPv4 networks as its IPv4 address.
-    pub fn contains(&self, ip: IpAddr) -> bool {
-        let ip = match ip {
-            IpAddr::V6(v6) => v6.to_ipv4_mapped().map_or(ip, IpAddr::V4),
-            v4 => v4,
-        };
-        match (self.addr, ip) {
-            (IpAddr::V4(net), IpAddr::V4(a)) => {
-                u32::from(a) & mask_u32(self.prefix_len) == u32::from(net)
-            }
-            (IpAddr::V6(net), IpAddr::V6(a)) => {
-                u128::from(a) & mask_u128(self.prefix_len) == u128::from(net)
-            }
-            _ => false,
-        }
-    }
-}
-
-fn mask_u32(prefix_len: u8) -> u32 {
-    u32::MAX
-        .checked_shl(32 - u32::from(prefix_len))
-        .unwrap_or(0)
-}
-
-fn mask_u128(prefix_len: u8) -> u128 {
-    u128::MAX
-        .checked_shl(128 - u32::from(prefix_len))
-        .unwrap_or(0)
-}
-
-impl FromStr for IpNetwork {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let (addr, len) = match s.split_once('/') {
-            Some((a, l)) => (a, Some(l)),
-            None => (s, None),
-        };
-        let addr: IpAddr = addr
-            .parse()
-            .map_err(|_| format!("{addr:?} is not an IP address"))?;
-        let max = if addr.is_ipv4() { 32 } else { 128 };
-        let len = match len {
-            None => max,
-            Some(l) => match l.parse::<u8>() {
-                Ok(n) if n <= max => n,
-                _ => return Err(format!("{l:?} is not a prefix length in 0..={max}")),
-            },
-        };
-        IpNetwork::new(addr, len).ok_or_else(|| format!("prefix length {len} is too long"))
-    }
-}
-
-impl fmt::Display for IpNetwork {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}/{}", self.addr, self.prefix_len)
-    }
+    let m = mounting.c_s_b();
+    let row = |i: usize| format!("[{:?}, {:?}, {:?}]", m[(i, 0)], m[(i, 1)], m[(i, 2)]);
+    format!("[{}, {}, {}]", row(0), row(1), row(2))
 }
 
 // ---------------------------------------------------------------------------
@@ -2048,22 +1832,22 @@ fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> Mq
         }
     };
     let version = match &raw.version {
-        None => crate::vda5050::Version::default(),
+        None => trackfuse_protocol::vda5050::Version::default(),
         Some(s) => s.get_ref().parse().unwrap_or_else(|e: String| {
             c.push(s.span(), "mqtt.version", e);
-            crate::vda5050::Version::default()
+            trackfuse_protocol::vda5050::Version::default()
         }),
     };
     let rate_hz = c.real(&raw.rate_hz, &ranges::MQTT_RATE_HZ, 10.0);
     let map_transform = match &raw.map_transform {
-        None => crate::vda5050::MapTransform::default(),
+        None => trackfuse_protocol::vda5050::MapTransform::default(),
         Some(v) => match v.get_ref().as_slice() {
             &[x_m, y_m, theta_deg]
                 if ranges::MQTT_MAP_TRANSFORM_XY.bounds.contains(x_m)
                     && ranges::MQTT_MAP_TRANSFORM_XY.bounds.contains(y_m)
                     && ranges::MQTT_MAP_TRANSFORM_THETA.bounds.contains(theta_deg) =>
             {
-                crate::vda5050::MapTransform {
+                trackfuse_protocol::vda5050::MapTransform {
                     x_m,
                     y_m,
                     theta_rad: theta_deg.to_radians(),
@@ -2079,7 +1863,7 @@ fn validate_mqtt(c: &mut Checker<'_>, m: &Spanned<raw::Mqtt>, path: &Path) -> Mq
                         ranges::MQTT_MAP_TRANSFORM_THETA.bounds.describe()
                     ),
                 );
-                crate::vda5050::MapTransform::default()
+                trackfuse_protocol::vda5050::MapTransform::default()
             }
         },
     };
@@ -2210,9 +1994,9 @@ fn secret_mode_problem(p: &Path, meta: &std::fs::Metadata) -> Option<String> {
 /// The key of an `output.auth_key_file` (or `listen --auth-key-file`):
 /// a regular file readable by its owner only, as for
 /// `mqtt.password_file`, holding 64 hexadecimal digits
-/// ([`crate::protocol::auth::AuthKey::from_hex_text`]). The error names
+/// ([`trackfuse_protocol::auth::AuthKey::from_hex_text`]). The error names
 /// the file and what is wrong.
-pub fn read_auth_key(p: &Path) -> Result<crate::protocol::auth::AuthKey, String> {
+pub fn read_auth_key(p: &Path) -> Result<trackfuse_protocol::auth::AuthKey, String> {
     use std::io::Read as _;
     let meta = std::fs::metadata(p).map_err(|e| format!("cannot read {}: {e}", p.display()))?;
     if !meta.is_file() {
@@ -2227,7 +2011,7 @@ pub fn read_auth_key(p: &Path) -> Result<crate::protocol::auth::AuthKey, String>
     std::fs::File::open(p)
         .and_then(|f| f.take(256).read_to_string(&mut text))
         .map_err(|e| format!("cannot read {}: {e}", p.display()))?;
-    crate::protocol::auth::AuthKey::from_hex_text(&text)
+    trackfuse_protocol::auth::AuthKey::from_hex_text(&text)
         .map_err(|e| format!("{}: {e}", p.display()))
 }
 
@@ -2736,7 +2520,7 @@ impl AlignmentFile {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::conventions::{Euler, Table2Angles};
+    use trackfuse_core::conventions::{Euler, Table2Angles};
 
     const MINIMAL: &str = "[site]\nlatitude_deg = 39.1\n\n[alignment]\nc_g_n = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n";
 
@@ -3082,7 +2866,7 @@ sick_destinations = ["192.168.0.10:5010", "192.168.0.11:5010"]
         assert_eq!(o.auth_key_file.as_deref(), Some(key.as_path()));
         assert_eq!(
             o.auth_key,
-            Some(crate::protocol::auth::AuthKey::from_hex_text(hex).unwrap())
+            Some(trackfuse_protocol::auth::AuthKey::from_hex_text(hex).unwrap())
         );
         // What the file holds is judged too, naming the file.
         for (content, why) in [
@@ -3534,15 +3318,11 @@ destinations = ["1.2.3.4"]
         for bad in ["10.0.0.0/33", "10.0.0/8", "x", "::/129", "1.2.3.4/"] {
             assert!(bad.parse::<IpNetwork>().is_err(), "{bad}");
         }
-        assert_eq!("flu".parse::<Mounting>().unwrap(), Mounting::Flu);
-        let m: Mounting = "[[0, 1, 0], [1, 0, 0], [0, 0, -1]]".parse().unwrap();
+        assert_eq!(parse_mounting("flu").unwrap(), Mounting::Flu);
+        let m = parse_mounting("[[0, 1, 0], [1, 0, 0], [0, 0, -1]]").unwrap();
         assert_eq!(m.c_s_b(), Mounting::Frd.c_s_b());
-        assert!(
-            "[[1, 1, 0], [1, 0, 0], [0, 0, -1]]"
-                .parse::<Mounting>()
-                .is_err()
-        );
-        assert!("down".parse::<Mounting>().is_err());
+        assert!(parse_mounting("[[1, 1, 0], [1, 0, 0], [0, 0, -1]]").is_err());
+        assert!(parse_mounting("down").is_err());
         // Every preset is a proper rotation; flu maps device forward (x) to b's y.
         for (_, m) in Mounting::PRESETS {
             let c = m.c_s_b();
@@ -3591,9 +3371,12 @@ destinations = ["1.2.3.4"]
             ),
             ("uagv", "acme", "agv-0001", "hall-a")
         );
-        assert_eq!(m.version, crate::vda5050::Version::V2_1);
+        assert_eq!(m.version, trackfuse_protocol::vda5050::Version::V2_1);
         assert_eq!(m.rate_hz, 10.0);
-        assert_eq!(m.map_transform, crate::vda5050::MapTransform::default());
+        assert_eq!(
+            m.map_transform,
+            trackfuse_protocol::vda5050::MapTransform::default()
+        );
         assert_eq!((m.username, m.password_file, m.tls_ca), (None, None, None));
     }
 
@@ -3612,7 +3395,7 @@ destinations = ["1.2.3.4"]
             (m.client_id.as_str(), m.interface_name.as_str()),
             ("x", "fleet")
         );
-        assert_eq!(m.version, crate::vda5050::Version::V3_0);
+        assert_eq!(m.version, trackfuse_protocol::vda5050::Version::V3_0);
         assert_eq!(m.rate_hz, 25.0);
         assert_eq!((m.map_transform.x_m, m.map_transform.y_m), (1.5, -2.0));
         assert!((m.map_transform.theta_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-15);

@@ -1,7 +1,9 @@
 //! Driving the engine from two time-ordered streams: the merge that replay,
 //! the benchmarks and the accuracy tests share.
 
-use crate::core::engine::{AhrsSample, Engine, FusedState, Refused, TrackerReport};
+use trackfuse_core::engine::{Engine, Refused};
+use trackfuse_core::fused::FusedState;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
 
 /// An input the engine refused, with where it came from (`PA`, `PT`: a
 /// row's place in its file, or `()`).

@@ -7,13 +7,10 @@
 pub mod cli;
 pub mod client;
 pub mod config;
-pub mod core;
 pub mod error;
 pub mod files;
 pub mod fusion_run;
 pub mod plot;
-pub mod protocol;
 pub mod replay;
 pub mod service;
 pub mod sim;
-pub mod vda5050;

@@ -3,9 +3,9 @@
 //! sigma over time; and, with a truth file, the horizontal error over time
 //! against that sigma. SVG only, through plotters' SVG backend.
 
-use crate::core::engine::Mode;
 use plotters::prelude::*;
 use std::path::Path;
+use trackfuse_core::fused::Mode;
 
 /// One plotted sample.
 #[derive(Debug, Clone, Copy, PartialEq)]

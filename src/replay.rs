@@ -2,11 +2,6 @@
 //! OUT.csv, with a summary a person can read. Deterministic: the output
 //! depends on the input files and the config only.
 
-use crate::core::engine::{
-    Engine, EngineConfig, EngineStats, Estimates, FusedState, MAX_FIX_RANGE_M, MAX_SPECIFIC_FORCE,
-    Mode, Refused,
-};
-use crate::core::time::Timestamp;
 use crate::error::{CliError, InputError, Location};
 use crate::files::{
     AHRS_COLUMNS, AhrsReader, OutputWriter, RowPlace, TRACKER_COLUMNS, TrackerReader,
@@ -15,6 +10,11 @@ use crate::fusion_run::{Refusal, fuse_placed_streams};
 use std::fmt;
 use std::io::{BufRead, Write};
 use std::path::Path;
+use trackfuse_core::engine::{
+    Engine, EngineConfig, EngineStats, Estimates, MAX_FIX_RANGE_M, MAX_SPECIFIC_FORCE, Refused,
+};
+use trackfuse_core::fused::{FusedState, Mode};
+use trackfuse_core::time::Timestamp;
 
 /// What happened during a replay, for the closing summary.
 #[derive(Debug, Clone, Default, PartialEq)]

@@ -5,8 +5,8 @@ mod support;
 
 use nalgebra::Vector3;
 use support::*;
-use trackfuse::core::engine::Mode;
 use trackfuse::sim::scenario::{Occlusion, OcclusionKind, Scenario, SensorSpec};
+use trackfuse_core::fused::Mode;
 
 /// Noiseless, 20 m/s curves, 40 s of dead reckoning after 10 s at rest: the
 /// end position matches the exact solution to better than 1 mm.
@@ -330,7 +330,7 @@ fn lever_arm_is_applied() {
     let mut cfg = engine_config(&s);
     cfg.lever_arm_b = Vector3::zeros();
     let (without, _) = run_merged(cfg, &sim);
-    let worst = |out: &[trackfuse::core::engine::FusedState]| {
+    let worst = |out: &[trackfuse_core::fused::FusedState]| {
         out.iter()
             .zip(&sim.truth)
             .filter(|(o, t)| t.t_s > 5.0 && o.mode != Mode::Invalid)

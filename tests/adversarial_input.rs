@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use support::daemon::{Daemon, collect, loopback_listen};
 use support::scratch;
-use trackfuse::core::engine::Mode;
+use trackfuse_core::fused::Mode;
 
 const LIMIT: Duration = Duration::from_secs(20);
 

@@ -286,7 +286,7 @@ fn row_times(path: &Path) -> Vec<i64> {
         .skip_while(|l| l.starts_with('#'))
         .skip(1)
         .map(|l| {
-            trackfuse::core::time::parse_seconds(l.split(',').next().unwrap())
+            trackfuse_core::time::parse_seconds(l.split(',').next().unwrap())
                 .unwrap_or_else(|e| panic!("{}: a torn row {l:?}: {e:?}", path.display()))
                 .0
         })

@@ -24,14 +24,14 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use support::daemon::{Daemon, assert_sane, collect, config_for, free_udp_port};
 use trackfuse::client::{ClientError, Received, Subscriber};
-use trackfuse::core::engine::Mode;
-use trackfuse::protocol::auth::AuthKey;
-use trackfuse::protocol::telegram::{
+use trackfuse::sim::devices::SimulatedDevices;
+use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::fused::Mode;
+use trackfuse_protocol::auth::AuthKey;
+use trackfuse_protocol::telegram::{
     AUTH_DATAGRAM_LEN, Cookie, CookieReply, DATAGRAM_LEN, Flags, Op, PoseTelegram, RequestId,
     SubscriptionRequest, crc32,
 };
-use trackfuse::sim::devices::SimulatedDevices;
-use trackfuse::sim::scenario::Scenario;
 
 const MAX_AGE: Duration = Duration::from_millis(500);
 /// The key of the keyed daemons, as its file holds it.

@@ -9,14 +9,14 @@ use support::scratch;
 use trackfuse::cli::calibrate::{CalibrateArgs, Method, calibrate, table2_listing};
 use trackfuse::cli::session_sim::{SessionSimArgs, TurningArg, run_session_sim};
 use trackfuse::config::AlignmentFile;
-use trackfuse::core::calibration::joint::{JointOptions, OutlierKind, solve_joint};
-use trackfuse::core::calibration::paper::solve_paper;
-use trackfuse::core::calibration::stats::{quantile, wrap_pi};
-use trackfuse::core::calibration::{Phase, Session, so3};
-use trackfuse::core::conventions::PAPER_TABLE2;
-use trackfuse::core::conventions::{Table2Angles, rotation_angle_between};
 use trackfuse::error::CliError;
 use trackfuse::sim::session::{Fault, SessionSimSpec, SimulatedSession, Turning, simulate_session};
+use trackfuse_core::calibration::joint::{JointOptions, OutlierKind, solve_joint};
+use trackfuse_core::calibration::paper::solve_paper;
+use trackfuse_core::calibration::stats::{quantile, wrap_pi};
+use trackfuse_core::calibration::{Phase, Session, so3};
+use trackfuse_core::conventions::PAPER_TABLE2;
+use trackfuse_core::conventions::{Table2Angles, rotation_angle_between};
 
 fn args(input: &Path, output: &Path, method: Method) -> CalibrateArgs {
     CalibrateArgs {
@@ -233,11 +233,11 @@ fn noisy_sessions_joint_meets_the_targets_beats_the_paper_5x_and_its_sigmas_are_
         for a in 0..3 {
             z_body.push(e_b[a] / joint.c_t_b_sigma[a]);
         }
-        let sd = |st: &[trackfuse::core::calibration::stats::AngleStats; 3]| {
+        let sd = |st: &[trackfuse_core::calibration::stats::AngleStats; 3]| {
             st.map(|s| deg(s.sd_population))
         };
         scatter_paper.push(sd(&paper.stations[1].stats));
-        let (_, js) = trackfuse::core::calibration::stats::table2_statistics(
+        let (_, js) = trackfuse_core::calibration::stats::table2_statistics(
             &joint.stations[1]
                 .per_pose
                 .iter()
@@ -881,7 +881,7 @@ fn a_rehearsal_session_from_the_simulator_command_calibrates_to_its_truth() {
 #[test]
 fn another_target_geometry_through_the_target_file() {
     let mut spec = SessionSimSpec::paper(9).perfect();
-    spec.target = trackfuse::core::calibration::TargetGeometry::new([
+    spec.target = trackfuse_core::calibration::TargetGeometry::new([
         nalgebra::Vector3::new(0.010, 0.005, 0.0),
         nalgebra::Vector3::new(0.070, 0.0, 0.002),
         nalgebra::Vector3::new(0.0, 0.060, -0.001),

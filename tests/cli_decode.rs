@@ -8,12 +8,12 @@ use std::io::Write;
 use std::process::{Command, Output, Stdio};
 
 use support::vectors::vectors;
-use trackfuse::config::Mounting;
-use trackfuse::core::conventions::Euler;
-use trackfuse::core::engine::AhrsSample;
-use trackfuse::core::time::Timestamp;
 use trackfuse::files::AhrsReader;
-use trackfuse::protocol::witmotion::WitAdapter;
+use trackfuse_core::conventions::Euler;
+use trackfuse_core::mounting::Mounting;
+use trackfuse_core::samples::AhrsSample;
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::witmotion::WitAdapter;
 
 /// Runs `trackfuse decode ARGS` with `stdin` piped in.
 fn decode(args: &[&str], stdin: &[u8]) -> Output {
@@ -220,8 +220,8 @@ fn the_xsens_recordings_decode_to_a_row_per_sample() {
 /// and mounting (the mapping to eq. 7, end to end through the binary).
 #[test]
 fn what_each_simulated_device_encodes_decodes_to_the_known_attitude() {
-    use trackfuse::config::AhrsProtocol;
-    use trackfuse::protocol::device::{AhrsEncoder, MAX_DEVICE_FRAME};
+    use trackfuse_protocol::device::AhrsProtocol;
+    use trackfuse_protocol::device::{AhrsEncoder, MAX_DEVICE_FRAME};
     let truth: Vec<AhrsSample> = (0..200)
         .map(|i| {
             let k = f64::from(i);
@@ -269,7 +269,7 @@ fn what_each_simulated_device_encodes_decodes_to_the_known_attitude() {
             let mut worst_att = 0f64;
             let mut worst_f = 0f64;
             for (g, w) in got.iter().zip(&truth) {
-                worst_att = worst_att.max(trackfuse::core::conventions::rotation_angle_between(
+                worst_att = worst_att.max(trackfuse_core::conventions::rotation_angle_between(
                     &g.attitude.c_b_g(),
                     &w.attitude.c_b_g(),
                 ));

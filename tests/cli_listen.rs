@@ -13,10 +13,12 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use nalgebra::{Matrix3, Vector3};
 use trackfuse::config::OutputConfig;
-use trackfuse::core::engine::{FusedState, Mode};
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::subscriptions::{SubscriptionCounters, SubscriptionTable};
-use trackfuse::protocol::telegram::{Flags, PoseTelegram};
+use trackfuse_core::fused::{FusedState, Mode};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::subscriptions::{
+    SubscriptionCounters, SubscriptionParams, SubscriptionTable,
+};
+use trackfuse_protocol::telegram::{Flags, PoseTelegram};
 
 // ---------------------------------------------------------------------------
 // The in-test daemon.
@@ -78,7 +80,7 @@ fn serve(sock: &UdpSocket, sc: Scenario, stop: &AtomicBool) -> SubscriptionCount
         lease_s: 10.0,
         ..OutputConfig::default()
     };
-    let mut table = SubscriptionTable::new(&output, [0x42; 16]);
+    let mut table = SubscriptionTable::new(&SubscriptionParams::from(&output), [0x42; 16]);
     let state = FusedState {
         t: Timestamp(0),
         mode: Mode::Tracker,

@@ -21,13 +21,16 @@ use nalgebra::Vector3;
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
 use trackfuse::config::{KeyRange, OutputConfig, parse, ranges};
-use trackfuse::core::conventions::Euler;
-use trackfuse::core::engine::{AhrsSample, Engine, Mode, TrackerReport};
-use trackfuse::core::rewind::RewindingEngine;
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::subscriptions::{Event, SubscriptionTable};
-use trackfuse::protocol::telegram::{Cookie, CookieReply, Op, SubscriptionRequest};
 use trackfuse::service::daemon::plan;
+use trackfuse_core::conventions::Euler;
+use trackfuse_core::engine::Engine;
+use trackfuse_core::fused::Mode;
+use trackfuse_core::rewind::RewindingEngine;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::subscriptions::SubscriptionParams;
+use trackfuse_protocol::subscriptions::{Event, SubscriptionTable};
+use trackfuse_protocol::telegram::{Cookie, CookieReply, Op, SubscriptionRequest};
 
 /// How a key's value is chosen.
 #[derive(Debug, Clone, Copy)]
@@ -238,7 +241,7 @@ fn run_engine(engine: Engine) -> usize {
     let ms = 1_000_000i64;
     let p = Vector3::new(3.0, 2.0, 0.5);
     let mut valid = 0;
-    let mut check = |s: trackfuse::core::engine::FusedState| {
+    let mut check = |s: trackfuse_core::fused::FusedState| {
         if s.mode != Mode::Invalid {
             assert!(
                 s.position
@@ -289,7 +292,9 @@ fn run_engine(engine: Engine) -> usize {
 /// a reload from the defaults to `output` and back.
 fn run_table(output: &OutputConfig) {
     let key = [7u8; 16];
-    let mut table = SubscriptionTable::new(output, key);
+    let params = SubscriptionParams::from(output);
+    let defaults = SubscriptionParams::from(&OutputConfig::default());
+    let mut table = SubscriptionTable::new(&params, key);
     let client: SocketAddr = "127.0.0.1:40000".parse().unwrap();
     let t0 = 1_765_530_000_000_000_000i64;
     let mut request = [0u8; 96];
@@ -331,10 +336,10 @@ fn run_table(output: &OutputConfig) {
     if destinations > 0 {
         assert!(sent >= 1, "{output:?}");
     }
-    let mut reloaded = SubscriptionTable::new(&OutputConfig::default(), key);
-    reloaded.reconfigure(output);
-    reloaded.reconfigure(&OutputConfig::default());
-    table.reconfigure(output);
+    let mut reloaded = SubscriptionTable::new(&defaults, key);
+    reloaded.reconfigure(&params);
+    reloaded.reconfigure(&defaults);
+    table.reconfigure(&params);
 }
 
 proptest! {

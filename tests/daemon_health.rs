@@ -12,8 +12,8 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use support::daemon::{Daemon, collect, config_for};
-use trackfuse::core::engine::Mode;
 use trackfuse::sim::scenario::{Occlusion, OcclusionKind, Scenario};
+use trackfuse_core::fused::Mode;
 
 /// The beam is lost over this window of scenario time, s.
 const OCCLUSION: (f64, f64) = (7.5, 10.0);

@@ -6,8 +6,8 @@ mod support;
 use std::time::Duration;
 
 use support::daemon::{Daemon, SampleIndex, assert_sane, collect, config_for, free_udp_port};
-use trackfuse::core::engine::Mode;
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::fused::Mode;
 
 #[test]
 fn tracker_mode_follows_truth_to_micrometres() {

@@ -22,9 +22,9 @@ use std::thread;
 use std::time::{Duration, Instant};
 
 use support::daemon::{Daemon, assert_sane, collect, config_for};
-use trackfuse::core::engine::Mode;
 use trackfuse::sim::devices::{DeviceOptions, SimulatedDevices};
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::fused::Mode;
 
 const SUBSCRIBERS: usize = 8;
 const SETTLE: Duration = Duration::from_secs(5);

@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 use support::daemon::{Daemon, collect, config_for};
 use support::mosquitto::{Message, Mosquitto, Subscriber, unix_ns};
-use trackfuse::core::engine::Mode;
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::fused::Mode;
 
 const PREFIX: &str = "uagv/v2/acme/agv-0001";
 
@@ -462,7 +462,7 @@ fn a_wrong_password_is_reported_and_retried_not_fatal() {
 #[test]
 fn one_broker_takes_fifty_vehicles() {
     use rumqttc::{AsyncClient, MqttOptions, QoS};
-    use trackfuse::vda5050::{Identity, MapTransform, Version, Visualizer};
+    use trackfuse_protocol::vda5050::{Identity, MapTransform, Version, Visualizer};
     let _one_at_a_time = support::daemon::exclusive();
     let dir = support::scratch("mqtt-load");
     let broker = Mosquitto::start(&dir, "allow_anonymous true\nmax_queued_messages 100000");
@@ -493,8 +493,8 @@ fn one_broker_takes_fifty_vehicles() {
                     };
                     let topic = id.topic("visualization");
                     let mut viz = Visualizer::new(id, "m".into(), MapTransform::default());
-                    let state = trackfuse::core::engine::FusedState {
-                        t: trackfuse::core::time::Timestamp(unix_ns() as i64),
+                    let state = trackfuse_core::fused::FusedState {
+                        t: trackfuse_core::time::Timestamp(unix_ns() as i64),
                         mode: Mode::Tracker,
                         position: nalgebra::Vector3::new(1.0, 2.0, 0.0),
                         velocity: nalgebra::Vector3::new(1.0, 0.0, 0.0),

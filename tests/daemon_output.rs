@@ -18,13 +18,13 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use support::daemon::{Daemon, assert_sane, collect, config_for, free_udp_port};
 use trackfuse::client::{ClientError, Received, Subscriber};
-use trackfuse::core::engine::Mode;
-use trackfuse::core::time::parse_seconds;
-use trackfuse::protocol::telegram::{
-    Cookie, CookieReply, DATAGRAM_LEN, Op, PoseTelegram, SubscriptionRequest, crc32,
-};
 use trackfuse::sim::devices::{DeviceOptions, SimulatedDevices};
 use trackfuse::sim::scenario::{Occlusion, OcclusionKind, Scenario};
+use trackfuse_core::fused::Mode;
+use trackfuse_core::time::parse_seconds;
+use trackfuse_protocol::telegram::{
+    Cookie, CookieReply, DATAGRAM_LEN, Op, PoseTelegram, SubscriptionRequest, crc32,
+};
 
 /// Telegrams older than this at reception fail `assert_sane` (the machine
 /// running the tests is loaded; the daemon's own delay is far below).
@@ -1205,7 +1205,7 @@ fn sigterm_stops_the_daemon_within_a_second_while_streaming() {
 
 #[test]
 fn sick_destinations_receive_the_lidarloc2_result_of_each_telegram() {
-    use trackfuse::protocol::sick::{self, decode_result};
+    use trackfuse_protocol::sick::{self, decode_result};
     let _one_at_a_time = support::daemon::exclusive();
     let rate_hz = 50.0;
     let tfp = UdpSocket::bind("127.0.0.1:0").unwrap();

@@ -15,19 +15,21 @@ mod support;
 
 use std::net::SocketAddr;
 
-use trackfuse::config::{LengthUnit, OutputConfig};
-use trackfuse::core::clock::ClockMap;
-use trackfuse::core::engine::{AhrsSample, Engine, TrackerReport};
-use trackfuse::core::rewind::RewindingEngine;
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::ahrs_text::{AhrsTextDecoder, encode_ahrs_line};
-use trackfuse::protocol::line::MAX_LINE_LEN;
-use trackfuse::protocol::subscriptions::SubscriptionTable;
-use trackfuse::protocol::telegram::{
+use trackfuse::config::OutputConfig;
+use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::clock::ClockMap;
+use trackfuse_core::engine::Engine;
+use trackfuse_core::rewind::RewindingEngine;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::ahrs_text::{AhrsTextDecoder, encode_ahrs_line};
+use trackfuse_protocol::line::MAX_LINE_LEN;
+use trackfuse_protocol::subscriptions::{SubscriptionParams, SubscriptionTable};
+use trackfuse_protocol::telegram::{
     Cookie, DATAGRAM_LEN, Flags, Op, PoseTelegram, SubscriptionRequest,
 };
-use trackfuse::protocol::tracker_text::{TrackerTextDecoder, encode_tracker_line};
-use trackfuse::sim::scenario::Scenario;
+use trackfuse_protocol::tracker_text::LengthUnit;
+use trackfuse_protocol::tracker_text::{TrackerTextDecoder, encode_tracker_line};
 
 /// Host clock of the test: device time plus a fixed offset plus a small
 /// varying delay, as the daemon sees arrivals.
@@ -76,7 +78,7 @@ fn the_daemon_per_sample_path_allocates_nothing() {
         lease_s: 1e6,
         ..OutputConfig::default()
     };
-    let mut table = SubscriptionTable::new(&output, [7; 16]);
+    let mut table = SubscriptionTable::new(&SubscriptionParams::from(&output), [7; 16]);
     let mut datagram = [0u8; DATAGRAM_LEN];
     let mut sent = 0u64;
     let mut rewound = 0u64;

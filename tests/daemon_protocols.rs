@@ -11,10 +11,11 @@ use std::time::{Duration, Instant};
 use nalgebra::Vector3;
 use support::daemon::{Daemon, SampleIndex, assert_sane, collect, free_udp_port};
 use trackfuse::client::Received;
-use trackfuse::config::{AhrsProtocol, Mounting, TrackerProtocol};
-use trackfuse::core::engine::Mode;
 use trackfuse::sim::devices::{DeviceOptions, SentReport, SimulatedDevices};
 use trackfuse::sim::scenario::{Occlusion, OcclusionKind, Scenario};
+use trackfuse_core::fused::Mode;
+use trackfuse_core::mounting::Mounting;
+use trackfuse_protocol::device::{AhrsProtocol, TrackerProtocol};
 
 /// Reported beam break (a `lost` line, an emScon error packet).
 const LOST: (f64, f64) = (4.0, 5.0);
@@ -97,7 +98,7 @@ fn run(name: &str, ahrs: AhrsProtocol, mounting: Mounting, tracker: TrackerProto
         tracker.as_str(),
         devices.ahrs_path().display(),
         ahrs.as_str(),
-        mounting.to_toml(),
+        trackfuse::config::mounting_toml(&mounting),
     );
     let daemon = Daemon::start(&dir, &config, listen);
     let mut sub = daemon.subscribe();

@@ -24,10 +24,10 @@ use std::time::{Duration, Instant};
 
 use support::daemon::{Daemon, config_for, exclusive, loopback_listen};
 use trackfuse::client::{Received, Subscriber};
-use trackfuse::core::engine::Mode;
-use trackfuse::protocol::telegram::NO_FIX;
 use trackfuse::sim::devices::{DeviceFault, DeviceOptions, ScheduledFault, SimulatedDevices};
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::fused::Mode;
+use trackfuse_protocol::telegram::NO_FIX;
 
 const SUBSCRIBERS: usize = 32;
 const AHRS_RATE_HZ: f64 = 200.0;

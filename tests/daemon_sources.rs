@@ -15,12 +15,12 @@ use std::time::{Duration, Instant};
 use nalgebra::Vector3;
 use support::daemon::{Daemon, SampleIndex, assert_sane, collect, config_for, free_udp_port};
 use trackfuse::client::Received;
-use trackfuse::core::engine::Mode;
-use trackfuse::protocol::telegram::NO_FIX;
 use trackfuse::sim::devices::{
     DeviceFault, DeviceOptions, PlayedSample, ScheduledFault, SimulatedDevices,
 };
 use trackfuse::sim::scenario::{Occlusion, OcclusionKind, Scenario};
+use trackfuse_core::fused::Mode;
+use trackfuse_protocol::telegram::NO_FIX;
 
 /// Telegram age allowed at reception: the machine is loaded, and the
 /// simulator's own threads can stall for tens of milliseconds.

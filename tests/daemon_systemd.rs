@@ -21,8 +21,8 @@ use std::time::{Duration, Instant};
 use nalgebra::{Quaternion, Rotation3, UnitQuaternion, Vector3};
 use support::daemon::{Daemon, assert_sane, collect, config_for, loopback_listen};
 use trackfuse::client::Received;
-use trackfuse::core::engine::Mode;
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::fused::Mode;
 
 /// WATCHDOG_USEC given to the daemon: pings are due every 200 ms.
 const WATCHDOG_USEC: u64 = 400_000;

@@ -16,10 +16,10 @@ use trackfuse::sim::devices::PlayedSample;
 
 use nalgebra::{Matrix3, UnitQuaternion};
 use support::daemon::{Daemon, assert_sane, collect, config_for, loopback_listen, play_once};
-use trackfuse::core::conventions::rotation_angle_between;
-use trackfuse::core::engine::Mode;
-use trackfuse::protocol::witmotion::WitAdapter;
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::conventions::rotation_angle_between;
+use trackfuse_core::fused::Mode;
+use trackfuse_protocol::witmotion::WitAdapter;
 
 #[test]
 fn a_witmotion_ahrs_is_fused_end_to_end() {

@@ -11,16 +11,17 @@ mod counting_alloc;
 static GLOBAL: counting_alloc::Counting = counting_alloc::Counting;
 
 use nalgebra::Vector3;
-use trackfuse::config::AhrsProtocol;
-use trackfuse::core::conventions::Euler;
-use trackfuse::core::engine::{AhrsSample, Mode};
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::device::{AhrsDecoder, AhrsEncoder, MAX_DEVICE_FRAME};
-use trackfuse::protocol::emscon::{
+use trackfuse_core::conventions::Euler;
+use trackfuse_core::fused::Mode;
+use trackfuse_core::samples::AhrsSample;
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::device::AhrsProtocol;
+use trackfuse_protocol::device::{AhrsDecoder, AhrsEncoder, MAX_DEVICE_FRAME};
+use trackfuse_protocol::emscon::{
     EmsconClient, EmsconServer, EmsconSettings, MeasValue, MultiMeasHeader,
 };
-use trackfuse::protocol::sick::{LocalizationResult, RESULT_LEN};
-use trackfuse::protocol::telegram::{Flags, PoseTelegram};
+use trackfuse_protocol::sick::{LocalizationResult, RESULT_LEN};
+use trackfuse_protocol::telegram::{Flags, PoseTelegram};
 
 const FRAMES: usize = 3000;
 

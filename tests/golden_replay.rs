@@ -29,11 +29,11 @@ use std::time::{Duration, Instant};
 
 use support::daemon::{Daemon, assert_sane, collect, free_udp_port};
 use trackfuse::client::Received;
-use trackfuse::config::{AhrsProtocol, TrackerProtocol};
-use trackfuse::core::engine::Mode;
 use trackfuse::sim::devices::{DeviceFault, DeviceOptions, ScheduledFault, SimulatedDevices};
 use trackfuse::sim::player::{CapturePlayer, PlayerOptions};
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::fused::Mode;
+use trackfuse_protocol::device::{AhrsProtocol, TrackerProtocol};
 
 /// One session: which protocols, which device faults on top of the
 /// scenario's own occlusions and outlier.
@@ -337,7 +337,7 @@ fn read_out(text: &str) -> Vec<OutRow> {
     rows(text)
         .into_iter()
         .map(|r| OutRow {
-            t_ns: trackfuse::core::time::parse_seconds(&r[0]).unwrap().0,
+            t_ns: trackfuse_core::time::parse_seconds(&r[0]).unwrap().0,
             mode: match r[1].as_str() {
                 "tracker" => Mode::Tracker,
                 "dead_reckoning" => Mode::DeadReckoning,
@@ -491,7 +491,7 @@ fn sessions_replay_live_through_the_daemon() {
         // How far the live clock mapping put each sample from where the
         // recording's did (the player's timing and the mapping's
         // convergence): what the position differences below come from.
-        let stamp = |r: &Vec<String>| trackfuse::core::time::parse_seconds(&r[0]).unwrap().0;
+        let stamp = |r: &Vec<String>| trackfuse_core::time::parse_seconds(&r[0]).unwrap().0;
         let shifts: Vec<f64> = pairs
             .iter()
             .map(|(a, b)| ((stamp(b) - offset - stamp(a)) as f64 * 1e-9).abs())

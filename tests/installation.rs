@@ -7,9 +7,10 @@
 mod support;
 
 use support::*;
-use trackfuse::core::engine::{Engine, EngineConfig, EngineStats, Estimates, Mode};
-use trackfuse::core::time_offset::TimeOffsetModel;
 use trackfuse::sim::scenario::{Imperfections, Scenario, Simulation};
+use trackfuse_core::engine::{Engine, EngineConfig, EngineStats, Estimates};
+use trackfuse_core::fused::Mode;
+use trackfuse_core::time_offset::TimeOffsetModel;
 
 /// What one run of the engine over a simulation measured.
 #[derive(Debug, Clone)]

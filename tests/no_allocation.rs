@@ -9,8 +9,8 @@ static GLOBAL: counting_alloc::Counting = counting_alloc::Counting;
 
 mod support;
 
-use trackfuse::core::engine::Engine;
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::engine::Engine;
 
 #[test]
 fn the_fusion_step_allocates_nothing() {

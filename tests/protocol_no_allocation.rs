@@ -10,13 +10,14 @@ mod counting_alloc;
 static GLOBAL: counting_alloc::Counting = counting_alloc::Counting;
 
 use nalgebra::{Matrix3, Vector3};
-use trackfuse::config::{LengthUnit, Mounting};
-use trackfuse::core::conventions::Euler;
-use trackfuse::core::engine::{AhrsSample, TrackerReport};
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::ahrs_text::{AhrsTextDecoder, DeviceMounting, encode_ahrs_line};
-use trackfuse::protocol::line::MAX_LINE_LEN;
-use trackfuse::protocol::tracker_text::{TrackerTextDecoder, encode_tracker_line};
+use trackfuse_core::conventions::Euler;
+use trackfuse_core::mounting::Mounting;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::ahrs_text::{AhrsTextDecoder, DeviceMounting, encode_ahrs_line};
+use trackfuse_protocol::line::MAX_LINE_LEN;
+use trackfuse_protocol::tracker_text::LengthUnit;
+use trackfuse_protocol::tracker_text::{TrackerTextDecoder, encode_tracker_line};
 
 #[test]
 fn text_protocols_allocate_nothing_per_line() {

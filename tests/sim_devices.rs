@@ -11,13 +11,14 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use support::scratch;
 
-use trackfuse::config::{LengthUnit, SimulatorConfig};
-use trackfuse::core::engine::{AhrsSample, TrackerReport};
-use trackfuse::protocol::ahrs_text::AhrsTextDecoder;
-use trackfuse::protocol::line::TextCounters;
-use trackfuse::protocol::tracker_text::TrackerTextDecoder;
+use trackfuse::config::SimulatorConfig;
 use trackfuse::sim::devices::{DeviceFault, DeviceOptions, ScheduledFault, SimulatedDevices};
 use trackfuse::sim::scenario::{Occlusion, OcclusionKind, Scenario};
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_protocol::ahrs_text::AhrsTextDecoder;
+use trackfuse_protocol::line::TextCounters;
+use trackfuse_protocol::tracker_text::LengthUnit;
+use trackfuse_protocol::tracker_text::TrackerTextDecoder;
 
 const READ_TIMEOUT: Duration = Duration::from_millis(20);
 

@@ -10,11 +10,13 @@ use std::net::SocketAddr;
 
 use nalgebra::{Matrix3, Vector3};
 use trackfuse::config::OutputConfig;
-use trackfuse::core::engine::{FusedState, Mode};
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::auth::AuthKey;
-use trackfuse::protocol::subscriptions::{SubscriptionCounters, SubscriptionTable};
-use trackfuse::protocol::telegram::{
+use trackfuse_core::fused::{FusedState, Mode};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::auth::AuthKey;
+use trackfuse_protocol::subscriptions::{
+    SubscriptionCounters, SubscriptionParams, SubscriptionTable,
+};
+use trackfuse_protocol::telegram::{
     AUTH_DATAGRAM_LEN, Cookie, CookieReply, Flags, Op, PoseTelegram, RequestId, SubscriptionRequest,
 };
 
@@ -36,7 +38,7 @@ fn exercise(key: Option<AuthKey>) -> (u64, SubscriptionCounters, u64) {
         auth_key: key.clone(),
         ..OutputConfig::default()
     };
-    let mut table = SubscriptionTable::new(&cfg, [0x5a; 16]);
+    let mut table = SubscriptionTable::new(&SubscriptionParams::from(&cfg), [0x5a; 16]);
     // Four ports of one host, three of another.
     let sources: Vec<SocketAddr> = (0..7)
         .map(|i| SocketAddr::from(([127, 0, 0, 1 + (i / 4) as u8], 40_000 + i)))

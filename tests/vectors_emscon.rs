@@ -9,8 +9,8 @@ mod support;
 use nalgebra::Vector3;
 use serde_json::Value;
 use support::vectors::{Vector, vectors};
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::emscon::{
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::emscon::{
     Command, Decoded, EmsconClient, EmsconDecoder, EmsconEvent, EmsconServer, EmsconSettings,
     Frame, Framer, MeasValue, MultiMeasHeader, Packet, STARTUP, encode_error_response,
     encode_multi_meas_result, encode_system_status_change,

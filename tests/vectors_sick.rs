@@ -5,7 +5,7 @@
 mod support;
 
 use support::vectors::vectors;
-use trackfuse::protocol::sick::{
+use trackfuse_protocol::sick::{
     LidarLoc1Error, LocalizationResult, Odometry, RESULT_LEN, decode_header,
     decode_lidarloc1_result, decode_odometry, decode_result,
 };

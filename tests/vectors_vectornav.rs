@@ -7,9 +7,9 @@ mod support;
 use nalgebra::Matrix3;
 use serde_json::Value;
 use support::vectors::{Vector, vectors};
-use trackfuse::config::Mounting;
-use trackfuse::protocol::ahrs::{DecoderCounters, DeviceSample, DeviceTime};
-use trackfuse::protocol::vectornav::{
+use trackfuse_core::mounting::Mounting;
+use trackfuse_protocol::ahrs::{DecoderCounters, DeviceSample, DeviceTime};
+use trackfuse_protocol::vectornav::{
     BinaryPacket, Sentence, SentenceError, VectorNavDecoder, check_sentence, checksum8,
     for_each_field, parse_binary, parse_sentence,
 };
@@ -190,7 +190,7 @@ fn binary_vectors_decode_to_their_stated_values() {
             let ns = p.time_startup_ns.unwrap() as i64;
             assert_eq!(
                 s.time,
-                DeviceTime::Clock(trackfuse::core::time::Timestamp(ns))
+                DeviceTime::Clock(trackfuse_core::time::Timestamp(ns))
             );
             assert_eq!(s.sample.t.0, ns);
             // V-B3: yaw 90, pitch 1.5, roll -0.5 with frd mounting.

@@ -7,9 +7,9 @@ mod support;
 
 use serde_json::Value as Json;
 use support::vectors::{Vector, vectors};
-use trackfuse::config::Mounting;
-use trackfuse::protocol::ahrs::{DecoderCounters, G0};
-use trackfuse::protocol::xsens::{
+use trackfuse_core::mounting::Mounting;
+use trackfuse_protocol::ahrs::{DecoderCounters, G0};
+use trackfuse_protocol::xsens::{
     DataId, LEN_EXTENDED, MID_MTDATA2, MtData2Items, Value, XbusFramer, XsensDecoder,
     frame_checksum_ok,
 };

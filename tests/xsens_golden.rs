@@ -14,9 +14,9 @@
 mod support;
 
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
-use trackfuse::config::Mounting;
-use trackfuse::protocol::ahrs::{DeviceSample, DeviceTime, G0};
-use trackfuse::protocol::xsens::{
+use trackfuse_core::mounting::Mounting;
+use trackfuse_protocol::ahrs::{DeviceSample, DeviceTime, G0};
+use trackfuse_protocol::xsens::{
     Coordinates, MID_MTDATA2, MtData2Items, Precision, Value, XbusFramer, XsensDecoder, data_id,
 };
 
@@ -430,7 +430,7 @@ fn recordings_decode_field_for_field_like_the_golden_files() {
                 .unwrap();
             assert_eq!(
                 s.time,
-                DeviceTime::Clock(trackfuse::core::time::Timestamp(fine * 100_000))
+                DeviceTime::Clock(trackfuse_core::time::Timestamp(fine * 100_000))
             );
             assert_eq!(s.sample.t.0, fine * 100_000);
             let err = (s.sample.attitude.c_b_g() - c_b_g).amax();

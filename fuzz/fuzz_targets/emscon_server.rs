@@ -3,7 +3,7 @@
 //! output bounded.
 
 use libfuzzer_sys::fuzz_target;
-use trackfuse::protocol::emscon::EmsconServer;
+use trackfuse_protocol::emscon::EmsconServer;
 
 fuzz_target!(|data: &[u8]| {
     let mut server = EmsconServer::new();

@@ -4,8 +4,8 @@
 //! output it queues stays bounded.
 
 use libfuzzer_sys::fuzz_target;
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::emscon::{EmsconClient, EmsconEvent, EmsconSettings};
+use trackfuse_protocol::core::time::Timestamp;
+use trackfuse_protocol::emscon::{EmsconClient, EmsconEvent, EmsconSettings};
 
 fuzz_target!(|data: &[u8]| {
     let mut client = EmsconClient::new(EmsconSettings::default());

@@ -3,8 +3,8 @@
 //! no panic, every fix finite.
 
 use libfuzzer_sys::fuzz_target;
-use trackfuse::config::LengthUnit;
-use trackfuse::protocol::tracker_text::TrackerTextDecoder;
+use trackfuse_protocol::tracker_text::LengthUnit;
+use trackfuse_protocol::tracker_text::TrackerTextDecoder;
 
 fuzz_target!(|data: &[u8]| {
     let Some((&cut, rest)) = data.split_first() else {
@@ -12,7 +12,7 @@ fuzz_target!(|data: &[u8]| {
     };
     let cut = usize::from(cut).min(rest.len());
     let mut d = TrackerTextDecoder::new(LengthUnit::Millimetre);
-    let check = |r: trackfuse::core::engine::TrackerReport| {
+    let check = |r: trackfuse_protocol::core::samples::TrackerReport| {
         if let Some(p) = r.position {
             assert!(p.iter().all(|v| v.is_finite()));
         }

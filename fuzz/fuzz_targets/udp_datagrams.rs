@@ -6,12 +6,11 @@
 
 use libfuzzer_sys::fuzz_target;
 use std::net::SocketAddr;
-use trackfuse::config::OutputConfig;
-use trackfuse::core::time::Timestamp;
-use trackfuse::protocol::auth::AuthKey;
-use trackfuse::protocol::sick;
-use trackfuse::protocol::subscriptions::SubscriptionTable;
-use trackfuse::protocol::telegram::{CookieReply, PoseTelegram, SubscriptionRequest};
+use trackfuse_protocol::core::time::Timestamp;
+use trackfuse_protocol::auth::AuthKey;
+use trackfuse_protocol::sick;
+use trackfuse_protocol::subscriptions::{SubscriptionParams, SubscriptionTable};
+use trackfuse_protocol::telegram::{CookieReply, PoseTelegram, SubscriptionRequest};
 
 fuzz_target!(|data: &[u8]| {
     let key = AuthKey::new([9; 32]);
@@ -24,11 +23,11 @@ fuzz_target!(|data: &[u8]| {
     let _ = sick::decode_result(data);
     let _ = sick::decode_odometry(data);
     let from: SocketAddr = "127.0.0.1:40000".parse().unwrap();
-    let mut table = SubscriptionTable::new(&OutputConfig::default(), [7; 16]);
+    let mut table = SubscriptionTable::new(&SubscriptionParams::default(), [7; 16]);
     let _ = table.on_datagram(Timestamp(1_000_000_000), from, data);
-    let keyed = OutputConfig {
+    let keyed = SubscriptionParams {
         auth_key: Some(key),
-        ..OutputConfig::default()
+        ..SubscriptionParams::default()
     };
     let mut table = SubscriptionTable::new(&keyed, [7; 16]);
     let _ = table.on_datagram(Timestamp(1_000_000_000), from, data);

@@ -2,8 +2,8 @@
 //! the input chooses decode without a panic, every sample is finite, and
 //! the counters add up.
 
-use trackfuse::config::AhrsProtocol;
-use trackfuse::protocol::device::AhrsDecoder;
+use trackfuse_protocol::device::AhrsProtocol;
+use trackfuse_protocol::device::AhrsDecoder;
 
 /// Feeds `data` (its first byte picks where the stream is cut) to a fresh
 /// decoder of `protocol` with the identity mounting.
@@ -14,7 +14,7 @@ pub fn ahrs(protocol: AhrsProtocol, data: &[u8]) {
     let cut = usize::from(cut).min(rest.len());
     let mut d = AhrsDecoder::new(protocol, nalgebra::Matrix3::identity(), 9.81);
     let mut samples = 0u64;
-    let mut check = |s: trackfuse::protocol::ahrs::DeviceSample| {
+    let mut check = |s: trackfuse_protocol::ahrs::DeviceSample| {
         samples += 1;
         let a = s.sample.attitude;
         assert!(a.heading.is_finite() && a.pitch.is_finite() && a.roll.is_finite());

@@ -7,19 +7,19 @@ use crate::config::{
     AlignmentBody, AlignmentFile, AlignmentMethod, AlignmentStation, AnglesDeg, Bounds,
     matrix_to_rows,
 };
-use crate::core::calibration::joint::{JointOptions, JointSolution, OutlierKind, solve_joint};
-use crate::core::calibration::paper::{PaperSolution, solve_paper};
-use crate::core::calibration::stats::{AngleStats, table2_statistics};
-use crate::core::calibration::{
-    CalibrationError, Observation, Phase, Session, TargetGeometry, validate,
-};
-use crate::core::conventions::{Euler, Table2Angles, rotation_angle_between};
 use crate::error::{CliError, ErrorTally, InputError, Location};
 use nalgebra::{Matrix3, Vector3};
 use serde::Deserialize;
 use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use trackfuse_core::calibration::joint::{JointOptions, JointSolution, OutlierKind, solve_joint};
+use trackfuse_core::calibration::paper::{PaperSolution, solve_paper};
+use trackfuse_core::calibration::stats::{AngleStats, table2_statistics};
+use trackfuse_core::calibration::{
+    CalibrationError, Observation, Phase, Session, TargetGeometry, validate,
+};
+use trackfuse_core::conventions::{Euler, Table2Angles, rotation_angle_between};
 
 /// Which estimator `calibrate` runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

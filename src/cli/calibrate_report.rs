@@ -16,15 +16,15 @@
 //!    claimed 1-sigma band of the estimate.
 
 use super::calibrate::ParsedSession;
-use crate::core::calibration::geometry::{CircleFit, fit_frame};
-use crate::core::calibration::joint::JointSolution;
-use crate::core::calibration::paper::{PaperSolution, fit_phase};
-use crate::core::calibration::stats::wrap_pi;
-use crate::core::calibration::{PoseEstimate, TargetGeometry, so3};
-use crate::core::conventions::Table2Angles;
 use nalgebra::{Matrix3, Vector3};
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use trackfuse_core::calibration::geometry::{CircleFit, fit_frame};
+use trackfuse_core::calibration::joint::JointSolution;
+use trackfuse_core::calibration::paper::{PaperSolution, fit_phase};
+use trackfuse_core::calibration::stats::wrap_pi;
+use trackfuse_core::calibration::{PoseEstimate, TargetGeometry, so3};
+use trackfuse_core::conventions::Table2Angles;
 
 const WIDTH: u32 = 1500;
 const HEIGHT: u32 = 1720;

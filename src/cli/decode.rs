@@ -18,17 +18,19 @@
 use std::io::{self, BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 
-use crate::config::{AhrsProtocol, Mounting, TrackerProtocol};
-use crate::config::{Bounds, LengthUnit};
-use crate::core::engine::{AhrsSample, TrackerReport};
-use crate::core::time::Timestamp;
+use crate::config::Bounds;
 use crate::error::CliError;
 use crate::files::capture::{Capture, CaptureEvent, CaptureSource, is_capture, read_capture};
 use crate::files::{AhrsWriter, TrackerWriter};
-use crate::protocol::ahrs::{DecoderCounters, DeviceSample, DeviceTime, G0};
-use crate::protocol::device::AhrsDecoder;
-use crate::protocol::emscon::{Decoded, EmsconDecoder, Packet};
-use crate::protocol::tracker_text::TrackerTextDecoder;
+use trackfuse_core::mounting::Mounting;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::ahrs::{DecoderCounters, DeviceSample, DeviceTime, G0};
+use trackfuse_protocol::device::AhrsDecoder;
+use trackfuse_protocol::device::{AhrsProtocol, TrackerProtocol};
+use trackfuse_protocol::emscon::{Decoded, EmsconDecoder, Packet};
+use trackfuse_protocol::tracker_text::LengthUnit;
+use trackfuse_protocol::tracker_text::TrackerTextDecoder;
 
 #[derive(Debug, clap::Args)]
 pub struct DecodeArgs {
@@ -41,7 +43,7 @@ pub struct DecodeArgs {
     pub input: Option<PathBuf>,
     /// How the device's axes sit on the vehicle: rfu, flu, frd or a 3x3
     /// matrix by rows (C_s^b); default: the protocol's.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::config::parse_mounting)]
     pub mounting: Option<Mounting>,
     /// Sample rate for devices without their own time: t_s is the packet
     /// counter (or the sample index) divided by it; [0.1, 100000] Hz.

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use crate::client::{ClientError, Received, Refused, Subscriber};
 use crate::config::Bounds;
 use crate::error::CliError;
-use crate::protocol::telegram::{MalformedCounters, PoseTelegram};
+use trackfuse_protocol::telegram::{MalformedCounters, PoseTelegram};
 
 /// How long the subscription may take before `listen` gives up (exit 1).
 pub const SUBSCRIBE_TIMEOUT: Duration = Duration::from_secs(5);
@@ -396,8 +396,8 @@ pub fn civil_from_days(days: i64) -> (i64, u32, u32) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::engine::Mode;
-    use crate::protocol::telegram::Flags;
+    use trackfuse_core::fused::Mode;
+    use trackfuse_protocol::telegram::Flags;
 
     fn iso(ns: u64) -> String {
         let mut v = Vec::new();
@@ -481,9 +481,9 @@ mod tests {
             sequence: 0,
             flags: Flags {
                 reacquired: false,
-                ..crate::protocol::telegram::tests::sample_telegram().flags
+                ..trackfuse_protocol::telegram::sample_telegram().flags
             },
-            ..crate::protocol::telegram::tests::sample_telegram()
+            ..trackfuse_protocol::telegram::sample_telegram()
         };
         let expected = concat!(
             r#"{"seq":0,"time_unix_ns":1765530000005000000,"time":"2025-12-12T09:00:00.005000Z","#,

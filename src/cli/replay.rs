@@ -1,8 +1,5 @@
 //! `trackfuse replay --config FILE --ahrs A.csv --tracker T.csv --output OUT.csv`.
 
-use crate::core::engine::Mode;
-use crate::core::filter::TimeOffsetModel;
-use crate::core::time::Timestamp;
 use crate::error::CliError;
 use crate::files::{AhrsReader, OutputWriter, TrackerReader, TruthReader, TruthRow};
 use crate::plot::{PlotDecimator, PlotPoint, write_replay_plot};
@@ -11,6 +8,9 @@ use anyhow::Context;
 use std::fs::File;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
+use trackfuse_core::filter::TimeOffsetModel;
+use trackfuse_core::fused::Mode;
+use trackfuse_core::time::Timestamp;
 
 #[derive(Debug, clap::Args)]
 pub struct ReplayArgs {

@@ -131,7 +131,7 @@ impl SessionSimArgs {
             }
             spec.faults.push(Fault::BumpedTarget {
                 station: 1,
-                phase: crate::core::calibration::Phase::Pose,
+                phase: trackfuse_core::calibration::Phase::Pose,
                 step,
                 angle_deg: 1.0,
             });

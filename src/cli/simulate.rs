@@ -4,7 +4,6 @@
 //! pseudo-terminal and a simulated tracker on a TCP port
 //! (`docs/simulator.md`).
 
-use crate::config::{AhrsProtocol, LengthUnit, Mounting, TrackerProtocol};
 use crate::error::CliError;
 use crate::files::{AhrsWriter, TrackerWriter, TruthRow, TruthWriter};
 use crate::sim::devices::{DeviceOptions, SimulatedDevices};
@@ -18,6 +17,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
+use trackfuse_core::mounting::Mounting;
+use trackfuse_protocol::device::{AhrsProtocol, TrackerProtocol};
+use trackfuse_protocol::tracker_text::LengthUnit;
 
 /// The scenario `--serve` plays when none is given.
 pub const SERVE_DEFAULT_SCENARIO: &str = "demo";
@@ -61,7 +63,7 @@ pub struct SimulateArgs {
     pub ahrs_protocol: AhrsProtocol,
     /// With --serve: how the simulated AHRS is mounted (rfu, flu, frd or a
     /// 3x3 matrix by rows); default: the protocol's default mounting.
-    #[arg(long, value_name = "M", conflicts_with = "out")]
+    #[arg(long, value_name = "M", value_parser = crate::config::parse_mounting, conflicts_with = "out")]
     pub mounting: Option<Mounting>,
     /// With --serve: a symbolic link kept pointing at the AHRS pseudo-terminal.
     #[arg(long, value_name = "PATH", conflicts_with = "out")]
@@ -185,10 +187,11 @@ fn serve(args: &SimulateArgs) -> Result<(), CliError> {
     };
     let s = devices.scenario();
     let sp = &s.sensors;
-    let mounting_text = args
-        .mounting
-        .unwrap_or_else(|| args.ahrs_protocol.default_mounting())
-        .to_toml();
+    let mounting_text = crate::config::mounting_toml(
+        &args
+            .mounting
+            .unwrap_or_else(|| args.ahrs_protocol.default_mounting()),
+    );
     super::print_stdout(&format!(
         "AHRS ({ahrs_protocol} protocol) on {ahrs_line}\n\
          tracker ({tracker_protocol} protocol) on {addr}\n\

@@ -7,9 +7,9 @@ use std::path::Path;
 use nalgebra::Vector3;
 
 use super::csv::{CsvReader, Row, RowPlace, TimeOrder};
-use crate::core::conventions::Euler;
-use crate::core::engine::AhrsSample;
 use crate::error::InputError;
+use trackfuse_core::conventions::Euler;
+use trackfuse_core::samples::AhrsSample;
 
 /// The header of `A.csv`.
 pub const AHRS_COLUMNS: [&str; 7] = [

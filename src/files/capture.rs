@@ -28,8 +28,8 @@ use std::io::{self, BufRead, Write};
 use std::path::Path;
 
 use super::csv::{MAX_LINE_BYTES, check_time_range, read_line_limited};
-use crate::core::time::{Timestamp, parse_seconds};
 use crate::error::{InputError, Location};
+use trackfuse_core::time::{Timestamp, parse_seconds};
 
 /// The first line of every capture.
 pub const CAPTURE_MAGIC: &str = "# trackfuse capture 1";

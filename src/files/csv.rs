@@ -8,9 +8,10 @@
 
 use std::io::{self, BufRead};
 use std::path::{Path, PathBuf};
+use trackfuse_protocol::line::{NumberError, parse_finite_f64};
 
-use crate::core::time::{Timestamp, parse_seconds};
 use crate::error::{InputError, Location};
+use trackfuse_core::time::{Timestamp, parse_seconds};
 
 /// The longest line a reader takes, in bytes (its line end not counted).
 /// A row of any of the formats is under 300 bytes; a longer line is not
@@ -509,30 +510,6 @@ pub(crate) fn check_time_range(t: Timestamp) -> Result<Timestamp, String> {
         Err(format!(
             "is outside the accepted range of t_s, [-{MAX_ABS_T_S}, {MAX_ABS_T_S}] s (about 126 years either side of the epoch)"
         ))
-    }
-}
-
-/// Why a field is not a finite number.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum NumberError {
-    Empty,
-    NotANumber,
-    /// `nan`, `inf` or a value beyond the f64 range.
-    NotFinite,
-}
-
-/// The number rule of every text input, the CSV files and the devices'
-/// text protocols alike, so a value reads the same wherever it is written:
-/// `str::parse::<f64>` on the already trimmed text (`12`, `-1.5`, `.5`,
-/// `1e-3`), and NaN and infinities refused, since no sample or coordinate
-/// can be one and they would poison the filter.
-#[inline]
-pub(crate) fn parse_finite_f64(s: &str) -> Result<f64, NumberError> {
-    match s.parse::<f64>() {
-        Ok(x) if x.is_finite() => Ok(x),
-        Ok(_) => Err(NumberError::NotFinite),
-        Err(_) if s.is_empty() => Err(NumberError::Empty),
-        Err(_) => Err(NumberError::NotANumber),
     }
 }
 

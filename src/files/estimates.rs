@@ -18,8 +18,8 @@ use std::io::{BufRead, Read as _};
 use std::path::Path;
 
 use crate::config::STANDARD_GRAVITY;
-use crate::core::engine::Estimates;
 use crate::error::{InputError, Location};
+use trackfuse_core::engine::Estimates;
 
 /// One microgravity, m/s^2.
 const MICRO_G: f64 = 1e-6 * STANDARD_GRAVITY;

@@ -30,7 +30,6 @@ mod tracker;
 mod truth;
 
 pub use ahrs::{AHRS_COLUMNS, AhrsReader, AhrsWriter};
-pub(crate) use csv::parse_finite_f64;
 pub use csv::{MAX_ABS_T_S, MAX_LINE_BYTES, RowPlace};
 pub use output::{OUTPUT_COLUMNS, OutputWriter};
 pub use tracker::{TRACKER_COLUMNS, TrackerReader, TrackerWriter};
@@ -67,14 +66,15 @@ pub fn read_text_bounded(path: &std::path::Path, max_bytes: u64) -> Result<Strin
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::conventions::Euler;
-    use crate::core::engine::{AhrsSample, FusedState, Mode, TrackerReport};
-    use crate::core::time::Timestamp;
     use crate::error::InputError;
     use nalgebra::{Matrix3, Vector3};
     use proptest::prelude::*;
     use std::io::Cursor;
     use std::path::Path;
+    use trackfuse_core::conventions::Euler;
+    use trackfuse_core::fused::{FusedState, Mode};
+    use trackfuse_core::samples::{AhrsSample, TrackerReport};
+    use trackfuse_core::time::Timestamp;
 
     fn ahrs(text: &str) -> Vec<Result<AhrsSample, InputError>> {
         AhrsReader::new(Cursor::new(text.as_bytes()), Path::new("A.csv")).collect()

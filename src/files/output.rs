@@ -3,7 +3,7 @@
 use std::io::{self, BufWriter, Write};
 
 use super::csv::Numbers;
-use crate::core::engine::{FusedState, Mode};
+use trackfuse_core::fused::{FusedState, Mode};
 
 /// The header of `OUT.csv`.
 pub const OUTPUT_COLUMNS: [&str; 9] = [

@@ -7,8 +7,8 @@ use std::path::Path;
 use nalgebra::Vector3;
 
 use super::csv::{CsvReader, Row, RowPlace, TimeOrder, show};
-use crate::core::engine::TrackerReport;
 use crate::error::InputError;
+use trackfuse_core::samples::TrackerReport;
 
 /// The header of `T.csv`.
 pub const TRACKER_COLUMNS: [&str; 5] = ["t_s", "x_mm", "y_mm", "z_mm", "status"];

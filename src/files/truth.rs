@@ -16,9 +16,9 @@ use std::path::Path;
 use nalgebra::Vector3;
 
 use super::csv::{CsvReader, Numbers, Row, TimeOrder, show};
-use crate::core::conventions::Euler;
-use crate::core::time::Timestamp;
 use crate::error::InputError;
+use trackfuse_core::conventions::Euler;
+use trackfuse_core::time::Timestamp;
 
 /// The header of the truth file.
 pub const TRUTH_COLUMNS: [&str; 11] = [

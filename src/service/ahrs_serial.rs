@@ -25,12 +25,6 @@ use serialport::{SerialPort, TTYPort};
 use tokio::io::unix::AsyncFd;
 use tokio::sync::mpsc::Sender;
 
-use crate::config::AhrsProtocol;
-use crate::core::clock::{ArrivalStamper, ClockMap};
-use crate::core::engine::AhrsSample;
-use crate::core::time::Timestamp;
-use crate::protocol::ahrs::DeviceTime;
-use crate::protocol::device::AhrsDecoder;
 use crate::service::SourceEvent;
 use crate::service::capture::CaptureTap;
 use crate::service::clock::HostClock;
@@ -38,6 +32,12 @@ use crate::service::ratelimit::RateLimit;
 use crate::service::reactor;
 use crate::service::source::{SourceLog, suppressed};
 use crate::service::status::{Metrics, Status};
+use trackfuse_core::clock::{ArrivalStamper, ClockMap};
+use trackfuse_core::samples::AhrsSample;
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::ahrs::DeviceTime;
+use trackfuse_protocol::device::AhrsDecoder;
+use trackfuse_protocol::device::AhrsProtocol;
 
 /// How long to wait before opening a missing device again.
 pub const REOPEN_INTERVAL: Duration = Duration::from_secs(1);
@@ -151,7 +151,7 @@ impl AhrsSource {
             stamper: ArrivalStamper::default(),
             unstamped: [AhrsSample {
                 t: Timestamp(0),
-                attitude: crate::core::conventions::Euler::default(),
+                attitude: trackfuse_core::conventions::Euler::default(),
                 f_b: nalgebra::Vector3::zeros(),
             }; UNSTAMPED_MAX],
             clock_map: ClockMap::default(),

@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use crate::sim::rng::Rng;
+use trackfuse_core::rng::Rng;
 
 /// First delay.
 pub const INITIAL: Duration = Duration::from_millis(100);

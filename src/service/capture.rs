@@ -15,11 +15,11 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use crate::core::time::Timestamp;
 use crate::files::capture::{CaptureSource, CaptureWriter, MAX_DATA_PER_RECORD};
 use crate::service::recorder::join_writer;
 use crate::service::recording::{REOPEN_INTERVAL, RecordingFile, Session, WriterHealth};
 use crate::service::status::{Metrics, RECORD_RAW, Status};
+use trackfuse_core::time::Timestamp;
 
 /// Chunks the channel holds: 2048 x 256 bytes, half a megabyte, several
 /// seconds of any device.

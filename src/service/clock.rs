@@ -9,7 +9,7 @@
 
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
-use crate::core::time::Timestamp;
+use trackfuse_core::time::Timestamp;
 
 #[derive(Debug, Clone, Copy)]
 pub struct HostClock {

@@ -18,10 +18,7 @@ use tokio::signal::unix::{SignalKind, signal};
 use tokio::sync::{mpsc, watch};
 
 use crate::config::Config;
-use crate::core::engine::{Engine, Estimates, Mode};
-use crate::core::rewind::RewindingEngine;
 use crate::error::CliError;
-use crate::protocol::subscriptions::SubscriptionTable;
 use crate::service::ahrs_serial::{self, AhrsSettings};
 use crate::service::capture::{CaptureHeaders, CaptureRecorder};
 use crate::service::clock::HostClock;
@@ -33,6 +30,10 @@ use crate::service::status::{Status, Totals, status_line};
 use crate::service::tracker_tcp::{self, TrackerSettings};
 use crate::service::{ESTIMATE_CHANNEL, SOURCE_CHANNEL, logging};
 use crate::sim::devices::{DeviceOptions, SimulatedDevices};
+use trackfuse_core::engine::{Engine, Estimates};
+use trackfuse_core::fused::Mode;
+use trackfuse_core::rewind::RewindingEngine;
+use trackfuse_protocol::subscriptions::SubscriptionTable;
 
 /// Status line interval on a terminal; under systemd once a minute (the
 /// journal is not a terminal to watch).
@@ -46,7 +47,7 @@ pub const STATUS_INTERVAL_JOURNAL: Duration = Duration::from_secs(60);
 /// would be refused here, never abort a task.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plan {
-    pub engine: crate::core::engine::EngineConfig,
+    pub engine: trackfuse_core::engine::EngineConfig,
     /// `[alignment]` and the timer period of the AHRS-silent stream.
     pub fusion: FusionSettings,
     pub tracker_latency_ns: i64,
@@ -156,7 +157,7 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
 
     let socket = publisher::bind(&config.output)
         .with_context(|| format!("cannot open output.listen {}", config.output.listen))?;
-    let table = SubscriptionTable::new(&config.output, mac_key()?);
+    let table = SubscriptionTable::new(&(&config.output).into(), mac_key()?);
     let publisher = Publisher::new(socket, table, &config.output, clock, status.clone())?;
     let listen = publisher.local_addr()?;
 

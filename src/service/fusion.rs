@@ -17,9 +17,6 @@ use nalgebra::{Matrix3, Vector3};
 use tokio::sync::mpsc::{Receiver, Sender};
 use tokio::sync::watch;
 
-use crate::core::engine::{FusedState, Mode, Refused, TrackerReport};
-use crate::core::rewind::RewindingEngine;
-use crate::core::time::Timestamp;
 use crate::service::SourceEvent;
 use crate::service::clock::HostClock;
 use crate::service::notify::Watchdog;
@@ -27,6 +24,11 @@ use crate::service::ratelimit::RateLimit;
 use crate::service::recorder::{Recorder, Row};
 use crate::service::source::suppressed;
 use crate::service::status::{Metrics, Snapshot, Status};
+use trackfuse_core::engine::Refused;
+use trackfuse_core::fused::{FusedState, Mode};
+use trackfuse_core::rewind::RewindingEngine;
+use trackfuse_core::samples::TrackerReport;
+use trackfuse_core::time::Timestamp;
 
 /// No AHRS sample for this long: the AHRS counts as silent (flag bit1) and
 /// the timer takes over the stream.

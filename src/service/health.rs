@@ -28,11 +28,12 @@ use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
 use crate::config::HealthConfig;
-use crate::core::engine::{Mode, NIS_BUCKET_BOUNDS};
-use crate::core::time::Timestamp;
 use crate::service::clock::HostClock;
 use crate::service::ratelimit::RateLimit;
 use crate::service::status::{Metrics, RECORD_FUSED, RECORD_RAW, Status};
+use trackfuse_core::engine::NIS_BUCKET_BOUNDS;
+use trackfuse_core::fused::Mode;
+use trackfuse_core::time::Timestamp;
 
 /// Longest request head (request line and headers) read; a longer one is
 /// answered 431.
@@ -590,8 +591,9 @@ impl Health {
         // What the filter has found about the installation (NaN before
         // the first fix).
         let est = snap.estimates;
-        let or_nan =
-            |f: &dyn Fn(&crate::core::engine::Estimates) -> f64| est.as_ref().map_or(f64::NAN, f);
+        let or_nan = |f: &dyn Fn(&trackfuse_core::engine::Estimates) -> f64| {
+            est.as_ref().map_or(f64::NAN, f)
+        };
         x.family(
             "trackfuse_tracker_latency_seconds",
             "gauge",
@@ -1222,9 +1224,9 @@ fn response(code: u16, reason: &str, body: &str, plain_text: bool) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::engine::FusedState;
     use crate::service::status::Snapshot;
     use nalgebra::{Matrix3, Vector3};
+    use trackfuse_core::fused::FusedState;
 
     fn health_with(state: Option<FusedState>) -> (Health, Arc<Status>) {
         let status = Arc::new(Status::default());

@@ -44,8 +44,8 @@ pub mod source;
 pub mod status;
 pub mod tracker_tcp;
 
-use crate::core::engine::{AhrsSample, TrackerReport};
-use crate::core::time::Timestamp;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_core::time::Timestamp;
 
 /// What the source tasks send to the fusion task, in arrival order.
 #[derive(Debug, Clone, Copy)]

@@ -35,13 +35,13 @@ use rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tokio::sync::{Notify, oneshot};
 
 use crate::config::MqttConfig;
-use crate::core::time::Timestamp;
 use crate::service::backoff::Backoff;
 use crate::service::clock::HostClock;
 use crate::service::ratelimit::RateLimit;
 use crate::service::source::suppressed;
 use crate::service::status::Status;
-use crate::vda5050::{ConnectionState, Identity, Visualizer};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::vda5050::{ConnectionState, Identity, Visualizer};
 
 /// Requests rumqttc may hold between the publisher and the socket: enough
 /// for a visualization message, a connection message and a disconnect;

@@ -26,7 +26,7 @@ use std::time::Duration;
 
 use sd_notify::NotifyState;
 
-use crate::core::time::Timestamp;
+use trackfuse_core::time::Timestamp;
 
 /// Environment variable naming the service manager's socket.
 pub const NOTIFY_SOCKET: &str = "NOTIFY_SOCKET";

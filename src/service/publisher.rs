@@ -29,15 +29,15 @@ use tokio::sync::mpsc::Receiver;
 use tokio::sync::watch;
 
 use crate::config::OutputConfig;
-use crate::protocol::auth::AuthKey;
-use crate::protocol::sick;
-use crate::protocol::subscriptions::{Event, Refusal, SubscriptionTable};
-use crate::protocol::telegram::{AUTH_DATAGRAM_LEN, DATAGRAM_LEN, Flags, PoseTelegram};
 use crate::service::clock::HostClock;
 use crate::service::fusion::Estimate;
 use crate::service::ratelimit::RateLimit;
 use crate::service::source::suppressed;
 use crate::service::status::{Metrics, Status};
+use trackfuse_protocol::auth::AuthKey;
+use trackfuse_protocol::sick;
+use trackfuse_protocol::subscriptions::{Event, Refusal, SubscriptionTable};
+use trackfuse_protocol::telegram::{AUTH_DATAGRAM_LEN, DATAGRAM_LEN, Flags, PoseTelegram};
 
 /// The `source id` of the SICK header: SICK's examples use 1 for a
 /// vehicle.
@@ -94,7 +94,7 @@ pub struct Publisher {
     v6: bool,
     /// Time of the previous estimate: half the interval since it is the
     /// slack of the rate schedule (`SubscriptionTable::due_with_slack`).
-    previous_t: Option<crate::core::time::Timestamp>,
+    previous_t: Option<trackfuse_core::time::Timestamp>,
     refused: RateLimit,
     send_failed: RateLimit,
     /// A reloaded `[output]`; `None` when the daemon never reloads.
@@ -110,17 +110,12 @@ impl Publisher {
         status: Arc<Status>,
     ) -> io::Result<Self> {
         let v6 = socket.local_addr()?.is_ipv6();
-        let sick_only = OutputConfig {
-            destinations: output.sick_destinations.clone(),
-            max_subscribers: 0,
-            ..output.clone()
-        };
         Ok(Self {
             socket: crate::service::reactor::register_readable(socket)?,
             auth: table.auth_key().cloned(),
             table,
             // Never fed a datagram, so the key signs nothing.
-            sick: SubscriptionTable::new(&sick_only, [0; 16]),
+            sick: SubscriptionTable::new(&output.sick_table(), [0; 16]),
             rate_hz: output.rate_hz,
             clock,
             status,
@@ -150,15 +145,11 @@ impl Publisher {
     /// looked at: the socket stays (the daemon refuses that change).
     pub fn reconfigure(&mut self, output: &OutputConfig) -> io::Result<()> {
         self.rate_hz = output.rate_hz;
-        let ended = self.table.reconfigure(output);
+        let ended = self.table.reconfigure(&output.into());
         if ended > 0 {
             tracing::warn!("reload: {ended} subscriber(s) outside the new output.allow dropped");
         }
-        self.sick.reconfigure(&OutputConfig {
-            destinations: output.sick_destinations.clone(),
-            max_subscribers: 0,
-            ..output.clone()
-        });
+        self.sick.reconfigure(&output.sick_table());
         let socket = socket2::SockRef::from(self.socket.get_ref());
         if self.v6 {
             socket.set_multicast_hops_v6(output.multicast_ttl)?;

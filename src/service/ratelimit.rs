@@ -4,7 +4,7 @@
 //! first occurrence is logged at once, later ones within the period are
 //! counted, and the next line says how many were suppressed.
 
-use crate::core::time::Timestamp;
+use trackfuse_core::time::Timestamp;
 
 #[derive(Debug, Clone, Copy)]
 pub struct RateLimit {

@@ -16,10 +16,11 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use crate::core::engine::{AhrsSample, Estimates, TrackerReport};
 use crate::files::{AhrsWriter, TrackerWriter};
 use crate::service::recording::{REOPEN_INTERVAL, RecordingFile, Session, WriterHealth};
 use crate::service::status::{Metrics, RECORD_FUSED, Status};
+use trackfuse_core::engine::Estimates;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
 
 /// Rows the channel holds: 10 s at 400 Hz.
 pub const RECORD_CHANNEL: usize = 4096;

@@ -40,10 +40,10 @@ use std::sync::Mutex;
 use std::sync::atomic::Ordering::Relaxed;
 use std::time::{Duration, Instant, SystemTime};
 
-use crate::core::time::Timestamp;
 use crate::service::ratelimit::RateLimit;
 use crate::service::source::suppressed;
 use crate::service::status::RecordMetrics;
+use trackfuse_core::time::Timestamp;
 
 /// Bytes a file holds in memory while its writes fail: about 15 s of A.csv
 /// at 400 Hz. Rows beyond are dropped (and counted) until a write goes

@@ -7,11 +7,11 @@ use std::sync::atomic::AtomicU64;
 use tokio::sync::mpsc::Sender;
 use tokio::sync::mpsc::error::TrySendError;
 
-use crate::core::time::Timestamp;
-use crate::protocol::line::TextCounters;
 use crate::service::SourceEvent;
 use crate::service::ratelimit::RateLimit;
 use crate::service::status::{Metrics, Status};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::line::TextCounters;
 
 /// " (N similar suppressed)" or nothing.
 pub fn suppressed(n: u64) -> String {

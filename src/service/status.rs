@@ -9,9 +9,10 @@ use std::fmt::Write as _;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU8, AtomicU64, Ordering::Relaxed};
 
-use crate::core::engine::{EngineStats, Estimates, FusedState, Mode};
-use crate::core::rewind::RewindStats;
-use crate::core::time::Timestamp;
+use trackfuse_core::engine::{EngineStats, Estimates};
+use trackfuse_core::fused::{FusedState, Mode};
+use trackfuse_core::rewind::RewindStats;
+use trackfuse_core::time::Timestamp;
 
 /// What the tasks count.
 #[derive(Debug, Default)]

@@ -32,12 +32,6 @@ use tokio::net::TcpStream;
 use tokio::sync::mpsc::Sender;
 use tokio::time::MissedTickBehavior;
 
-use crate::config::{LengthUnit, TrackerProtocol};
-use crate::core::clock::ClockMap;
-use crate::core::engine::TrackerReport;
-use crate::core::time::Timestamp;
-use crate::protocol::emscon::{ClientPhase, EmsconClient, EmsconEvent, EmsconSettings};
-use crate::protocol::tracker_text::TrackerTextDecoder;
 use crate::service::SourceEvent;
 use crate::service::backoff::Backoff;
 use crate::service::capture::CaptureTap;
@@ -45,6 +39,13 @@ use crate::service::clock::HostClock;
 use crate::service::ratelimit::RateLimit;
 use crate::service::source::{SourceLog, suppressed};
 use crate::service::status::{Metrics, Status};
+use trackfuse_core::clock::ClockMap;
+use trackfuse_core::samples::TrackerReport;
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::device::TrackerProtocol;
+use trackfuse_protocol::emscon::{ClientPhase, EmsconClient, EmsconEvent, EmsconSettings};
+use trackfuse_protocol::tracker_text::LengthUnit;
+use trackfuse_protocol::tracker_text::TrackerTextDecoder;
 
 /// A connection that delivers nothing for this long is dropped and made
 /// again (a half-open TCP connection after a bridge reboot looks exactly

@@ -28,16 +28,18 @@ use socket2::{Domain, Protocol, SockRef, Socket, Type};
 
 use nalgebra::Matrix3;
 
-use super::rng::Rng;
 use super::scenario::{SCENARIOS, Scenario, SensorSpec, Simulation, Truth};
-use crate::config::{AhrsProtocol, LengthUnit, SimulatorConfig, TrackerProtocol};
-use crate::core::engine::{AhrsSample, TrackerReport};
-use crate::core::time::Timestamp;
-use crate::protocol::device::{AhrsEncoder, MAX_DEVICE_FRAME};
-use crate::protocol::emscon::{EmsconServer, MeasValue, MultiMeasHeader};
-use crate::protocol::line::MAX_LINE_LEN;
-use crate::protocol::tracker_text::encode_tracker_line;
-use crate::protocol::xsens::SAMPLE_TIME_FINE_HZ;
+use crate::config::SimulatorConfig;
+use trackfuse_core::rng::Rng;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::device::{AhrsEncoder, MAX_DEVICE_FRAME};
+use trackfuse_protocol::device::{AhrsProtocol, TrackerProtocol};
+use trackfuse_protocol::emscon::{EmsconServer, MeasValue, MultiMeasHeader};
+use trackfuse_protocol::line::MAX_LINE_LEN;
+use trackfuse_protocol::tracker_text::LengthUnit;
+use trackfuse_protocol::tracker_text::encode_tracker_line;
+use trackfuse_protocol::xsens::SAMPLE_TIME_FINE_HZ;
 
 /// The longest the device threads sleep between looks at the stop flag
 /// (and, for the tracker, at its listening socket).
@@ -1431,7 +1433,7 @@ mod tests {
         ns.iter()
             .map(|&t| AhrsSample {
                 t: Timestamp(t),
-                attitude: crate::core::conventions::Euler::new(0.0, 0.0, 0.0),
+                attitude: trackfuse_core::conventions::Euler::new(0.0, 0.0, 0.0),
                 f_b: Vector3::zeros(),
             })
             .collect()
@@ -1570,7 +1572,7 @@ mod tests {
         }
         let g = garbage(&mut rng, 400);
         assert!(g.iter().filter(|&&b| b == b'\n').count() > 5);
-        let mut dec = crate::protocol::ahrs_text::AhrsTextDecoder::default();
+        let mut dec = trackfuse_protocol::ahrs_text::AhrsTextDecoder::default();
         let mut out = 0;
         dec.feed(&g, |_| out += 1);
         assert_eq!(out, 0);

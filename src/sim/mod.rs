@@ -6,7 +6,6 @@
 
 pub mod devices;
 pub mod player;
-pub mod rng;
 pub mod scenario;
 pub mod session;
 pub mod trajectory;

@@ -35,10 +35,10 @@ use super::devices::{
     Client, POLL_INTERVAL, Pty, Sent, bind_listener, check_link_path, lock, point_link,
     remove_link, unix_now_ns,
 };
-use crate::config::TrackerProtocol;
-use crate::core::time::Timestamp;
 use crate::files::capture::{Capture, CaptureEvent, CaptureSource, read_capture_file};
-use crate::protocol::emscon::{Decoded, EmsconDecoder, MeasValue, Packet};
+use trackfuse_core::time::Timestamp;
+use trackfuse_protocol::device::TrackerProtocol;
+use trackfuse_protocol::emscon::{Decoded, EmsconDecoder, MeasValue, Packet};
 
 /// How long before a recorded `open` the device is brought back.
 pub const REOPEN_LEAD: Duration = Duration::from_millis(50);

@@ -3,14 +3,14 @@
 //! noise, bias and a wandering tilt error, and a tracker with the noise of a
 //! Leica AT901 (15 um + 5 um/m) that loses the beam in occlusion windows.
 
-use super::rng::Rng;
 use super::trajectory::{Lissajous, SpeedProfile, Trajectory, Wobble};
-use crate::core::conventions::{Euler, Table2Angles};
-use crate::core::earth::Earth;
-use crate::core::engine::{AhrsSample, TrackerReport};
-use crate::core::time::Timestamp;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use std::fmt::Write as _;
+use trackfuse_core::conventions::{Euler, Table2Angles};
+use trackfuse_core::earth::Earth;
+use trackfuse_core::rng::Rng;
+use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_core::time::Timestamp;
 
 /// Standard gravity, for converting mg and ug figures.
 pub const G0: f64 = 9.806_65;

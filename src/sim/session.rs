@@ -18,12 +18,12 @@
 //! Pure: the session and its truth are produced in memory; the CLI writes
 //! the files.
 
-use super::rng::Rng;
-use crate::core::calibration::{Observation, Phase, Session, TargetGeometry, so3};
-use crate::core::conventions::{Euler, Table2Angles, heading_deg_0_360, r_x, r_z};
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use serde::Serialize;
 use std::fmt::Write as _;
+use trackfuse_core::calibration::{Observation, Phase, Session, TargetGeometry, so3};
+use trackfuse_core::conventions::{Euler, Table2Angles, heading_deg_0_360, r_x, r_z};
+use trackfuse_core::rng::Rng;
 
 /// The turning sense of the turntable, seen from above.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -589,8 +589,8 @@ impl SimulatedSession {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::calibration::axis_tilt_from_vertical;
-    use crate::core::conventions::rotation_angle_between;
+    use trackfuse_core::calibration::axis_tilt_from_vertical;
+    use trackfuse_core::conventions::rotation_angle_between;
 
     #[test]
     fn euler_of_round_trips_near_gimbal_lock() {

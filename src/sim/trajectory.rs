@@ -6,8 +6,8 @@
 //! suspension). Position, velocity and acceleration are exact; the heading
 //! follows the path tangent.
 
-use crate::core::conventions::Euler;
 use nalgebra::Vector3;
+use trackfuse_core::conventions::Euler;
 
 /// The exact kinematic state of the accelerometer centre.
 #[derive(Debug, Clone, Copy, PartialEq)]

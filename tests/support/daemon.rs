@@ -8,9 +8,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use trackfuse::client::{Received, Subscriber};
-use trackfuse::core::engine::Mode;
 use trackfuse::sim::devices::{DeviceOptions, PlayedSample, SimulatedDevices};
 use trackfuse::sim::scenario::Scenario;
+use trackfuse_core::fused::Mode;
 
 /// Held by each daemon test for its whole run: the tests of one binary
 /// then run one at a time. They measure timing against truth, and two

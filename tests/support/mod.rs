@@ -11,10 +11,11 @@ pub mod vectors;
 use nalgebra::{Matrix3, Vector3};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use trackfuse::core::engine::{Engine, EngineConfig, FusedState};
-use trackfuse::core::mechanization::{ForcePolynomial, NavState, advance};
 use trackfuse::fusion_run::fuse_streams;
 use trackfuse::sim::scenario::{Scenario, Simulation};
+use trackfuse_core::engine::{Engine, EngineConfig};
+use trackfuse_core::fused::FusedState;
+use trackfuse_core::mechanization::{ForcePolynomial, NavState, advance};
 
 /// The engine config of a scenario, through the same TOML a user replays
 /// with (`Scenario::config_toml`), so the tests also check that file.
