@@ -1,5 +1,4 @@
-//! A blocking subscriber of the UDP pose stream (INTERFACES.md sections 4
-//! and 4a, `docs/udp-output.md`): the client side of the `TFS1` / `TFC1`
+//! A blocking subscriber of the UDP pose stream (`docs/udp-output.md`): the client side of the `TFS1` / `TFC1`
 //! handshake, lease renewal, and decoding of the `TFP1` telegrams; with a
 //! key ([`Subscriber::with_auth_key`]), the same over the authenticated
 //! `TFSA` / `TFCA` / `TFPA`. It is what `trackfuse listen` runs on, and

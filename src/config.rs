@@ -1,4 +1,4 @@
-//! The TOML configuration (INTERFACES.md section 3) and the alignment file
+//! The TOML configuration (`docs/config.md`) and the alignment file
 //! that `trackfuse calibrate` writes (section 6).
 //!
 //! Two layers, so that the rest of the program never sees an unchecked
@@ -744,7 +744,7 @@ pub struct HealthConfig {
 }
 
 /// `[mqtt]`: VDA 5050 `visualization` and `connection` to a fleet manager
-/// through an MQTT broker (INTERFACES.md section 7, `docs/mqtt.md`). Paths
+/// through an MQTT broker (`docs/mqtt.md`). Paths
 /// are resolved against the config file's directory; the password itself
 /// is read by the daemon at start, never kept here.
 #[derive(Debug, Clone, PartialEq)]
@@ -2289,7 +2289,7 @@ fn key_path_at(text: &str, pos: usize) -> Option<String> {
 }
 
 // ---------------------------------------------------------------------------
-// The alignment file (INTERFACES.md section 6).
+// The alignment file (`docs/calibration.md`).
 // ---------------------------------------------------------------------------
 
 /// How `calibrate` estimated the alignment.
@@ -2339,7 +2339,7 @@ pub struct AlignmentStation {
     pub name: String,
     /// `C_g^n` by rows, a proper rotation.
     pub c_g_n: [[f64; 3]; 3],
-    /// Table 2 angles of `c_g_n` (paper-notes.md), degrees.
+    /// Table 2 angles of `c_g_n` (docs/paper-notes.md), degrees.
     pub euler_deg: AnglesDeg,
     /// 1-sigma uncertainty of those angles, degrees.
     pub sigma_deg: AnglesDeg,
@@ -2461,7 +2461,7 @@ impl AlignmentFile {
         self.stations.iter().find(|s| s.name == name)
     }
 
-    /// The file in exactly the layout of INTERFACES.md section 6, with the
+    /// The file in exactly the layout of `docs/calibration.md`, "ALIGN.toml", with the
     /// angle tables inline and a comment per key. (`toml::to_string` of this
     /// struct gives the same document, but writes `euler_deg` and
     /// `sigma_deg` as `[stations.euler_deg]` sub-tables, since the toml

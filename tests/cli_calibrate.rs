@@ -57,7 +57,7 @@ struct Angles {
     roll: f64,
 }
 
-/// ALIGN.toml, exactly the layout of INTERFACES.md section 6.
+/// ALIGN.toml, exactly the layout of `docs/calibration.md`, "ALIGN.toml".
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct Align {

@@ -1,4 +1,4 @@
-//! `trackfuse decode` (INTERFACES.md sections 1 and 5) run as the real
+//! `trackfuse decode` (`docs/trackfuse.1.md`, `docs/protocols.md`) run as the real
 //! binary: captures in, A.csv rows out, the summary line on stderr, exit 0
 //! whenever the input could be read.
 

@@ -1,8 +1,8 @@
 //! The real daemon's UDP output, end to end on loopback: refusals of
 //! malformed and unauthorised requests, the subscriber limit, lapsing
 //! leases, static (unicast and multicast) destinations, the rate limit,
-//! recording and replay, and SIGTERM (INTERFACES.md sections 2, 3, 4, 4a;
-//! docs/udp-output.md).
+//! recording and replay, and SIGTERM (`docs/replay.md`, `docs/config.md`,
+//! `docs/udp-output.md`).
 //!
 //! Every test runs a short non-looping scenario on simulated devices and
 //! is bounded to a few seconds; every stream of telegrams is checked with
@@ -866,7 +866,7 @@ fn rate_hz_limits_each_subscriber() {
             (rate_hz - 5.0..=rate_hz + 5.0).contains(&rate),
             "subscriber {name}: {rate} telegrams/s at rate_hz {rate_hz}"
         );
-        // INTERFACES.md 4a: a telegram "when at least 1/rate_hz has passed
+        // docs/udp-output.md, "The live stream": a telegram "when at least 1/rate_hz has passed
         // since its last one", with the schedule's slack of at most 2 %.
         assert!(
             min_ms >= period_ms * 0.98 - 1e-6,

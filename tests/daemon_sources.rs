@@ -1299,7 +1299,7 @@ fn nothing_connected_runs_and_sends_mode_0_on_the_timer() {
     stop(daemon);
 }
 
-/// INTERFACES.md 4a: "While the AHRS is silent the daemon keeps sending at
+/// docs/udp-output.md, "The live stream": "While the AHRS is silent the daemon keeps sending at
 /// `rate_hz` on a timer."
 #[test]
 fn timer_keeps_rate_hz_while_the_ahrs_is_silent() {

@@ -1,7 +1,7 @@
 //! `trackfuse calibrate --input SESSION.csv --output ALIGN.toml
 //! [--method joint|paper] [--report REPORT.svg] [--target TARGET.toml]`:
 //! `C_t^b` and every station's `C_g^n` from a calibration session
-//! (INTERFACES.md section 6; method in `docs/calibration.md`).
+//! (formats and method in `docs/calibration.md`).
 
 use crate::config::{
     AlignmentBody, AlignmentFile, AlignmentMethod, AlignmentStation, AnglesDeg, Bounds,
@@ -42,7 +42,7 @@ impl Method {
 /// `trackfuse calibrate`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CalibrateArgs {
-    /// The calibration session (SESSION.csv, INTERFACES.md section 6).
+    /// The calibration session (SESSION.csv, docs/calibration.md).
     #[arg(long, value_name = "SESSION.csv")]
     pub input: PathBuf,
     /// Where to write the alignment file.

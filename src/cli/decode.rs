@@ -1,6 +1,6 @@
 //! `trackfuse decode --protocol NAME [--input FILE] [--mounting M]
 //! [--rate-hz R] [--gravity G]`: a raw device capture into replay rows on
-//! stdout (INTERFACES.md sections 1 and 5), the counterpart of gpsd's
+//! stdout (`docs/trackfuse.1.md`, `docs/protocols.md`), the counterpart of gpsd's
 //! gpsdecode. It drives the same decoders as the daemon, so a capture
 //! decodes here exactly as it would live.
 //!
@@ -197,7 +197,7 @@ fn protocol_names() -> Vec<&'static str> {
     names
 }
 
-/// Gives decoded samples their `t_s` (INTERFACES.md section 5): the
+/// Gives decoded samples their `t_s` (`docs/protocols.md`): the
 /// device's own time, else its packet counter over the rate, else the
 /// sample index over the rate.
 struct Timing {

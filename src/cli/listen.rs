@@ -1,5 +1,5 @@
 //! `trackfuse listen ADDR`: subscribe to a daemon and print its pose
-//! telegrams as JSON lines (INTERFACES.md section 1; the fields and exit
+//! telegrams as JSON lines (`docs/trackfuse.1.md`; the fields and exit
 //! codes are in docs/udp-output.md, "trackfuse listen").
 
 use std::io::{self, BufWriter, Write};

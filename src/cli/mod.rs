@@ -1,4 +1,4 @@
-//! The command line: one binary, subcommands (INTERFACES.md section 1).
+//! The command line: one binary, subcommands (`docs/trackfuse.1.md`).
 
 pub mod calibrate;
 pub mod calibrate_report;

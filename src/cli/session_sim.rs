@@ -22,7 +22,7 @@ pub enum TurningArg {
 /// A simulated calibration session (the paper's setup).
 #[derive(Debug, Clone, clap::Args)]
 pub struct SessionSimArgs {
-    /// Where to write the session (SESSION.csv, INTERFACES.md section 6).
+    /// Where to write the session (SESSION.csv, docs/calibration.md).
     #[arg(long, value_name = "SESSION.csv")]
     pub session: PathBuf,
     /// Where to write the truth (TOML: C_t^b, each station's C_g^n, each

@@ -1,4 +1,4 @@
-//! `A.csv`: one row per AHRS sample (INTERFACES.md section 2).
+//! `A.csv`: one row per AHRS sample (`docs/replay.md`).
 
 use std::fs::File;
 use std::io::{self, BufRead, BufReader, BufWriter, Write};
@@ -108,7 +108,7 @@ impl<W: Write> AhrsWriter<W> {
         let [h, p, r] = s.attitude.to_deg().map(|x| x + 0.0);
         let f = s.f_b.map(|x| x + 0.0);
         // The resolution `trackfuse decode` writes device data with
-        // (INTERFACES.md section 5): 1e-7 deg and 1e-7 m/s^2, far below any
+        // (`docs/protocols.md`): 1e-7 deg and 1e-7 m/s^2, far below any
         // AHRS's noise, and what real recordings look like.
         writeln!(
             self.out,

@@ -1,4 +1,4 @@
-//! The replay file formats (INTERFACES.md section 2): readers for `A.csv`
+//! The replay file formats (`docs/replay.md`): readers for `A.csv`
 //! and `T.csv` (and the simulator's truth file), writers for all of them and
 //! for `OUT.csv`.
 //!

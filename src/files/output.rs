@@ -1,4 +1,4 @@
-//! `OUT.csv`: one row per fused state (INTERFACES.md section 2).
+//! `OUT.csv`: one row per fused state (`docs/replay.md`).
 
 use std::io::{self, BufWriter, Write};
 

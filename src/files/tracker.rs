@@ -1,4 +1,4 @@
-//! `T.csv`: one row per tracker report (INTERFACES.md section 2).
+//! `T.csv`: one row per tracker report (`docs/replay.md`).
 
 use std::fs::File;
 use std::io::{self, BufRead, BufReader, BufWriter, Write};

@@ -1,5 +1,5 @@
 //! Reconnection delays: from 100 ms, doubling, capped at 2 s, with jitter
-//! (INTERFACES.md section 4a), so that a fleet of daemons restarted
+//! (`docs/udp-output.md`, "The live stream"), so that a fleet of daemons restarted
 //! together does not hammer a tracker bridge in lockstep.
 
 use std::time::Duration;

@@ -4,7 +4,7 @@
 //! publisher; tracker reports are queued, or applied by rewinding when
 //! they arrive late ([`RewindingEngine`]). While the AHRS is silent (no
 //! sample for [`AHRS_STALE`]) it keeps the stream going on a timer at
-//! `output.rate_hz` (INTERFACES.md section 4a): mode 1 with the "AHRS
+//! `output.rate_hz` (`docs/udp-output.md`, "The live stream"): mode 1 with the "AHRS
 //! stale" flag and the last attitude while fresh fixes arrive (the
 //! position is the newest fix, the velocity the difference of the last
 //! two), mode 0 otherwise. A `lost` report ends that at once; a fix older

@@ -1,5 +1,4 @@
-//! `[record] dir`: what the daemon fused, as A.csv and T.csv (INTERFACES.md
-//! section 2) with the daemon's time stamps, so that `trackfuse replay`
+//! `[record] dir`: what the daemon fused, as A.csv and T.csv (`docs/replay.md`) with the daemon's time stamps, so that `trackfuse replay`
 //! on a recording reproduces the run.
 //!
 //! File writes can block (a slow disk, a full SD card), so they happen on

@@ -687,7 +687,7 @@ impl Scenario {
         }
     }
 
-    /// The replay config matching this scenario (INTERFACES.md section 3).
+    /// The replay config matching this scenario (`docs/config.md`).
     pub fn config_toml(&self) -> String {
         let sp = &self.sensors;
         let mut s = String::new();

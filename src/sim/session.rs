@@ -192,7 +192,7 @@ pub struct SimulatedSession {
     pub truth: SessionTruth,
 }
 
-/// The SESSION.csv header (INTERFACES.md section 6).
+/// The SESSION.csv header (`docs/calibration.md`).
 pub const SESSION_HEADER: &str =
     "station,phase,step,heading_deg,pitch_deg,roll_deg,o_x,o_y,o_z,x_x,x_y,x_z,y_x,y_y,y_z";
 
@@ -483,7 +483,7 @@ impl SimulatedSession {
         Session { stations, rows }
     }
 
-    /// SESSION.csv (INTERFACES.md section 6): a comment, the header, rows.
+    /// SESSION.csv (`docs/calibration.md`): a comment, the header, rows.
     pub fn to_csv(&self) -> String {
         let mut s = String::new();
         let _ = writeln!(

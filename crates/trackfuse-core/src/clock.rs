@@ -1,5 +1,5 @@
 //! Device clock to host clock: the online offset and drift estimate of
-//! INTERFACES.md section 4a.
+//! `docs/udp-output.md`, "The live stream".
 //!
 //! A device stamps each sample with its own clock (`t_s`, its own rate and
 //! epoch); the host knows only when the line arrived. Arrival is the true

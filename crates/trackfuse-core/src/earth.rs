@@ -125,7 +125,7 @@ mod tests {
 
     #[test]
     fn eq3_components_match_the_written_out_form() {
-        // paper-notes.md eq. 3, corrected, term by term.
+        // docs/paper-notes.md eq. 3, corrected, term by term.
         let lat = 39.1f64.to_radians();
         let e = Earth::new(lat, 50.0, None);
         let v = Vector3::new(12.0, -7.0, 0.4);

@@ -54,7 +54,7 @@ pub struct DeviceSample {
 }
 
 /// What a binary decoder counted, in the terms of `decode`'s summary line
-/// (INTERFACES.md section 5).
+/// (`docs/protocols.md`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct DecoderCounters {
     /// Bytes consumed.

@@ -1,4 +1,4 @@
-//! The AHRS `text` protocol (INTERFACES.md section 5, `docs/protocols.md`):
+//! The AHRS `text` protocol (`docs/protocols.md`):
 //! one ASCII line per sample,
 //!
 //! ```text

@@ -21,7 +21,7 @@ use crate::xsens::{EncodeOptions as XsensEncodeOptions, XsensDecoder, encode_mtd
 use trackfuse_core::samples::AhrsSample;
 use trackfuse_core::time::Timestamp;
 
-/// Tracker protocols by their config names (INTERFACES.md section 5).
+/// Tracker protocols by their config names (`docs/protocols.md`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum TrackerProtocol {
     Text,
@@ -50,7 +50,7 @@ impl fmt::Display for TrackerProtocol {
     }
 }
 
-/// AHRS protocols by their config names (INTERFACES.md section 5).
+/// AHRS protocols by their config names (`docs/protocols.md`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum AhrsProtocol {
     Text,

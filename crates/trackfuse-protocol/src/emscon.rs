@@ -2,7 +2,7 @@
 //! structs of Leica's `ES_C_API_Def.h` over TCP (port 700), little-endian,
 //! `#pragma pack(4)` (doubles 4-aligned, so no padding after three `i32`),
 //! every packet `{ i32 lPacketSize (total, header included), i32 type }`
-//! first (`../shared/protocols/tracker.md` section 1,
+//! first (`docs/protocol-emscon.md`, "Sources and struct reference";
 //! `docs/protocol-emscon.md`). Offsets are written out explicitly, never
 //! through `repr(C)`.
 //!

@@ -1,5 +1,5 @@
 //! ASCII line framing shared by the two `text` device protocols
-//! (INTERFACES.md sections 4a and 5, `docs/protocols.md`): a streaming line
+//! (`docs/protocols.md`, "The text protocols"): a streaming line
 //! splitter, the optional NMEA-style `*HH` checksum, `#` comments, field
 //! splitting and the counters both decoders keep.
 //!

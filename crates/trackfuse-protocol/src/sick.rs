@@ -1,7 +1,7 @@
-//! SICK LiDAR-LOC 2 compatible pose output (INTERFACES.md section 4b): the
+//! SICK LiDAR-LOC 2 compatible pose output (`docs/udp-output.md`, "SICK LiDAR-LOC 2 compatible output"): the
 //! UDP "MOPS" message of type 5 version 2 (LocalizationControllerResult),
 //! as SICK's open-source driver `sick_lidar_localization` encodes and
-//! decodes it (`../shared/protocols/agv-output.md` section 1).
+//! decodes it (sources in the same section).
 //!
 //! A message is a 16-byte header and a payload. The header's own byte
 //! order follows its payload-type field (`0x06C2` little-endian payload,

@@ -1,5 +1,4 @@
-//! The subscription table of the UDP pose stream (INTERFACES.md sections 4
-//! and 4a) as a pure state machine: the daemon feeds it the datagrams that
+//! The subscription table of the UDP pose stream (`docs/udp-output.md`) as a pure state machine: the daemon feeds it the datagrams that
 //! reach its listen socket and asks it, at every estimate and on its timer,
 //! which destinations are due. Time is an input (monotonic nanoseconds as a
 //! [`Timestamp`]); nothing here reads a clock, touches a socket or
@@ -46,7 +45,7 @@ use trackfuse_core::time::Timestamp;
 
 /// Length of one cookie time slot. A cookie is accepted in the slot it was
 /// issued in and in the next one, so its lifetime is between one and two
-/// slots: the 60..120 s INTERFACES.md asks for.
+/// slots: the 60..120 s of `docs/udp-output.md`, "The live stream".
 pub const COOKIE_SLOT_NS: i64 = 60_000_000_000;
 
 /// What the daemon does with a datagram: send `datagram` (a `TFC1`, or a

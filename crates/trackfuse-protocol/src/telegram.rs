@@ -1,4 +1,4 @@
-//! The UDP wire formats of INTERFACES.md section 4: the `TFP1` pose
+//! The UDP wire formats of `docs/udp-output.md`: the `TFP1` pose
 //! telegram, the `TFS1` subscription request and the `TFC1` cookie reply;
 //! and their authenticated forms `TFPA`, `TFSA` and `TFCA`
 //! (docs/udp-output.md, "Authenticated telegrams"), used instead of them
@@ -68,7 +68,7 @@ pub const NO_FIX: u32 = u32::MAX;
 /// controller cannot mistake "very old" for "never".
 pub const MAX_SINCE_FIX_US: u32 = u32::MAX - 1;
 
-// Pose telegram offsets (INTERFACES.md section 4).
+// Pose telegram offsets (`docs/udp-output.md`).
 const P_SEQUENCE: usize = 4;
 const P_TIME: usize = 8;
 const P_MODE: usize = 16;
@@ -419,7 +419,7 @@ pub fn since_fix_field(since_fix_ns: Option<i64>) -> u32 {
 }
 
 impl PoseTelegram {
-    /// A mode-0 telegram as INTERFACES.md section 4a prescribes: zero
+    /// A mode-0 telegram as `docs/udp-output.md`, "The live stream", prescribes: zero
     /// position and velocity, the quaternion (1, 0, 0, 0) and infinite
     /// sigma. The daemon sends these when it has no valid pose (or no
     /// estimate at all yet), so controllers see the loss instead of silence.
@@ -683,7 +683,7 @@ impl SubscriptionRequest {
 
     /// Validates length, magic, CRC, operation, reserved bytes 5..8 and
     /// padding 24..92. Strict on purpose: anything else is malformed and
-    /// gets no answer (INTERFACES.md section 4a).
+    /// gets no answer (`docs/udp-output.md`, "The live stream").
     pub fn decode(bytes: &[u8]) -> Result<Self, DecodeError> {
         Self::decode_fields(frame(bytes, &REQUEST_MAGIC)?, R_PADDING)
     }

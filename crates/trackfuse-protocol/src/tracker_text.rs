@@ -1,4 +1,4 @@
-//! The tracker `text` protocol (INTERFACES.md section 5,
+//! The tracker `text` protocol (`docs/protocols.md`,
 //! `docs/protocols.md`): one ASCII line per report,
 //!
 //! ```text
@@ -9,7 +9,7 @@
 //! or m), `t_s` the tracker's clock in seconds, `status` `ok` (the default
 //! when left out or empty) or `lost` (beam broken: whatever the coordinate
 //! fields hold, empty or stale, is ignored). The optional `*HH` checksum is
-//! the AHRS protocol's: INTERFACES.md 4a has both text protocols accept it.
+//! the AHRS protocol's: the live stream's rules (`docs/udp-output.md`) have both text protocols accept it.
 
 use nalgebra::Vector3;
 

@@ -1,4 +1,4 @@
-//! VDA 5050 messages for the fleet manager (INTERFACES.md section 7,
+//! VDA 5050 messages for the fleet manager (`docs/mqtt.md`,
 //! `docs/mqtt.md`): `visualization` and `connection`, as JSON, from the
 //! fused estimate. Pure: no I/O, no clocks (the caller passes the times).
 //!

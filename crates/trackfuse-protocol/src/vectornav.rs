@@ -1,5 +1,5 @@
 //! VectorNav VN-100 / VN-200 / VN-300 output, ASCII and binary on the same
-//! port (`../shared/protocols/ahrs-vectornav.md`, `docs/protocol-vectornav.md`).
+//! port (`docs/protocol-vectornav.md`).
 //!
 //! Layers, each public so tests and fuzzing can reach it:
 //!

@@ -1,7 +1,7 @@
 //! WIT-motion standard protocol (JY901, JY61, WT901, HWT901B, ...): 11-byte
 //! packets `0x55 TYPE D0..D7 SUM`, `SUM` the low byte of the sum of the
 //! first ten bytes, the data four little-endian `i16`
-//! (`../shared/protocols/ahrs-witmotion.md`).
+//! (`docs/protocols.md`, "WIT-motion").
 //!
 //! Two pure stages, fed with byte slices, allocation-free:
 //!
@@ -20,7 +20,7 @@
 //!   until the next one starts.
 //!
 //! - [`WitAdapter`] maps a sample to the paper's conventions
-//!   (`paper-notes.md`): attitude from the quaternion when the device sends
+//!   (`docs/paper-notes.md`): attitude from the quaternion when the device sends
 //!   one, else from the angles; the device's attitude is taken as `C_s^g`
 //!   with g = ENU, angles in the Z-Y-X order the datasheets state
 //!   (`C_s^g = Rz(yaw) Ry(pitch) Rx(roll)`) and the quaternion rotating
@@ -436,7 +436,7 @@ mod tests {
         (out, *f.counters())
     }
 
-    /// The vectors of `../shared/protocols/test-vectors.json` (synthetic:
+    /// The vectors of `tests/data/protocols/test-vectors.json` (synthetic:
     /// built from the documented formulas; no public capture exists).
     #[test]
     fn documented_vectors_decode_exactly() {

@@ -1,5 +1,5 @@
 //! Xsens MTi binary output: Xbus frames carrying MTData2 (MID 0x36), the
-//! `xsens-mtdata2` AHRS protocol (`../shared/protocols/ahrs-xsens.md`,
+//! `xsens-mtdata2` AHRS protocol (`docs/protocol-xsens.md`,
 //! user documentation in `docs/protocol-xsens.md`).
 //!
 //! Three pure layers, fed with byte slices, allocation-free:

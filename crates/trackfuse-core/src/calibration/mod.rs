@@ -1,6 +1,6 @@
 //! Calibration of the target-to-body matrix `C_t^b` and each tracker
 //! station's `C_g^n` from a calibration session (the paper's section 2.2 and
-//! INTERFACES.md section 6); method and choices in `docs/calibration.md`.
+//! `docs/calibration.md`); method and choices in `docs/calibration.md`.
 //!
 //! Pure maths: a [`Session`] of rows (an AHRS attitude and the three target
 //! points measured by the tracker at the same moment) goes in, a solution
