@@ -15,7 +15,7 @@
 //!    station's estimate (the paper's Table 2 figure of merit), with the
 //!    claimed 1-sigma band of the estimate.
 
-use super::calibrate::ParsedSession;
+use super::calibrate_session::ParsedSession;
 use nalgebra::{Matrix3, Vector3};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -23,7 +23,7 @@ use trackfuse_core::calibration::geometry::{CircleFit, fit_frame};
 use trackfuse_core::calibration::joint::JointSolution;
 use trackfuse_core::calibration::paper::{PaperSolution, fit_phase};
 use trackfuse_core::calibration::stats::wrap_pi;
-use trackfuse_core::calibration::{PoseEstimate, TargetGeometry, so3};
+use trackfuse_core::calibration::{PoseEstimate, Session, TargetGeometry, so3};
 use trackfuse_core::conventions::Table2Angles;
 
 const WIDTH: u32 = 1500;
@@ -96,6 +96,28 @@ pub fn render(
 ) -> Result<String, String> {
     let session = &parsed.session;
     // 1, 2: the circles (the paper's fits, or fitted here for the picture).
+    let circles = circles(session, target, paper);
+    // 3, 4: residuals per row and per-pose scatter of the chosen method.
+    let (method, rows, scatter) = if let Some(j) = joint {
+        let (rows, scatter) = joint_rows(session, j);
+        ("joint", rows, scatter)
+    } else if let Some(p) = paper {
+        let (rows, scatter) = paper_rows(session, target, p);
+        ("paper", rows, scatter)
+    } else {
+        return Err("no solution to draw".into());
+    };
+    let sub = subtitle(paper, joint);
+    draw_page(parsed, method, sub, &circles, &rows, &scatter)
+}
+
+/// The circles traced in the turntable phases: the paper's fits, or fitted
+/// here for the picture.
+fn circles(
+    session: &Session,
+    target: &TargetGeometry,
+    paper: Option<&PaperSolution>,
+) -> Vec<Circle3> {
     let fits = match paper {
         Some(p) => p.phases.clone(),
         None => session
@@ -105,74 +127,109 @@ pub fn render(
             .filter_map(|g| fit_phase(session, target, g).ok())
             .collect(),
     };
-    let circles: Vec<Circle3> = fits
-        .iter()
+    fits.iter()
         .map(|f| Circle3 {
             label: format!("{} ({})", f.phase, session.stations[f.station]),
             circle: f.circle.clone(),
             misalignment_deg: f.misalignment.to_degrees(),
         })
+        .collect()
+}
+
+/// The joint solution's residual per row (outliers marked) and per-pose
+/// scatter per station.
+fn joint_rows(session: &Session, j: &JointSolution) -> (Vec<RowPoint>, Vec<Scatter>) {
+    let rows = j
+        .residuals
+        .iter()
+        .map(|r| RowPoint {
+            line: session.rows[r.row].line as f64,
+            attitude_deg: r.attitude.map(f64::to_degrees),
+            point_um: r.point_rms * 1e6,
+            outlier: !r.used,
+        })
         .collect();
+    let scatter = j
+        .stations
+        .iter()
+        .map(|st| Scatter {
+            name: session.stations[st.station].clone(),
+            poses: st.poses,
+            deviations: deviations(&st.per_pose, &st.angles),
+            sigma_deg: st.sigma.map(f64::to_degrees),
+        })
+        .collect();
+    (rows, scatter)
+}
 
-    // 3, 4: residuals per row and per-pose scatter of the chosen method.
-    let (method, rows, scatter): (&str, Vec<RowPoint>, Vec<Scatter>) = if let Some(j) = joint {
-        let rows = j
-            .residuals
-            .iter()
-            .map(|r| RowPoint {
-                line: session.rows[r.row].line as f64,
-                attitude_deg: r.attitude.map(f64::to_degrees),
-                point_um: r.point_rms * 1e6,
-                outlier: !r.used,
+/// The paper solution's attitude residual and point fit per row, and the
+/// per-pose scatter per station.
+fn paper_rows(
+    session: &Session,
+    target: &TargetGeometry,
+    p: &PaperSolution,
+) -> (Vec<RowPoint>, Vec<Scatter>) {
+    let mut c_g_n: Vec<Option<Matrix3<f64>>> = vec![None; session.stations.len()];
+    for st in &p.stations {
+        c_g_n[st.station] = Some(st.c_g_n);
+    }
+    let rows = session
+        .rows
+        .iter()
+        .filter_map(|row| {
+            let y = c_g_n[row.station]?;
+            let s = target.c_t_n_eq8(&row.points)?;
+            let r = so3::log(&(row.c_b_g * p.c_t_b * s.transpose() * y));
+            let fit = fit_frame(&target.points, &row.points)?;
+            Some(RowPoint {
+                line: row.line as f64,
+                attitude_deg: r.map(f64::to_degrees),
+                point_um: (fit.sum_sq / 3.0).sqrt() * 1e6,
+                outlier: false,
             })
-            .collect();
-        let scatter = j
-            .stations
-            .iter()
-            .map(|st| Scatter {
-                name: session.stations[st.station].clone(),
-                poses: st.poses,
-                deviations: deviations(&st.per_pose, &st.angles),
-                sigma_deg: st.sigma.map(f64::to_degrees),
-            })
-            .collect();
-        ("joint", rows, scatter)
-    } else if let Some(p) = paper {
-        let mut c_g_n: Vec<Option<Matrix3<f64>>> = vec![None; session.stations.len()];
-        for st in &p.stations {
-            c_g_n[st.station] = Some(st.c_g_n);
-        }
-        let rows = session
-            .rows
-            .iter()
-            .filter_map(|row| {
-                let y = c_g_n[row.station]?;
-                let s = target.c_t_n_eq8(&row.points)?;
-                let r = so3::log(&(row.c_b_g * p.c_t_b * s.transpose() * y));
-                let fit = fit_frame(&target.points, &row.points)?;
-                Some(RowPoint {
-                    line: row.line as f64,
-                    attitude_deg: r.map(f64::to_degrees),
-                    point_um: (fit.sum_sq / 3.0).sqrt() * 1e6,
-                    outlier: false,
-                })
-            })
-            .collect();
-        let scatter = p
-            .stations
-            .iter()
-            .map(|st| Scatter {
-                name: session.stations[st.station].clone(),
-                poses: st.poses,
-                deviations: deviations(&st.per_pose, &st.angles),
-                sigma_deg: st.sigma.map(f64::to_degrees),
-            })
-            .collect();
-        ("paper", rows, scatter)
-    } else {
-        return Err("no solution to draw".into());
-    };
+        })
+        .collect();
+    let scatter = p
+        .stations
+        .iter()
+        .map(|st| Scatter {
+            name: session.stations[st.station].clone(),
+            poses: st.poses,
+            deviations: deviations(&st.per_pose, &st.angles),
+            sigma_deg: st.sigma.map(f64::to_degrees),
+        })
+        .collect();
+    (rows, scatter)
+}
 
+/// The line under the title: the AHRS noise and outliers of the joint
+/// solution, or the raw matrix's orthogonality of the paper's.
+fn subtitle(paper: Option<&PaperSolution>, joint: Option<&JointSolution>) -> String {
+    match (joint, paper) {
+        (Some(j), _) => format!(
+            "AHRS noise from the residuals: tilt {:.4} deg, heading {:.4} deg; {} outlier row(s) left out (red)",
+            j.noise.ahrs_tilt.to_degrees(),
+            j.noise.ahrs_heading.to_degrees(),
+            j.outliers.len()
+        ),
+        (None, Some(p)) => format!(
+            "C_t^b from the circle normals; raw direction-cosine matrix off orthogonal by {:.5}",
+            p.orthogonality_residual
+        ),
+        _ => String::new(),
+    }
+}
+
+/// The page: the title and `sub`, then the four figures.
+fn draw_page(
+    parsed: &ParsedSession,
+    method: &str,
+    sub: String,
+    circles: &[Circle3],
+    rows: &[RowPoint],
+    scatter: &[Scatter],
+) -> Result<String, String> {
+    let session = &parsed.session;
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (WIDTH, HEIGHT)).into_drawing_area();
@@ -187,26 +244,13 @@ pub fn render(
         parts[0]
             .draw(&Text::new(title, (15, 12), (FONT, 22).into_font()))
             .map_err(err)?;
-        let sub = match (joint, paper) {
-            (Some(j), _) => format!(
-                "AHRS noise from the residuals: tilt {:.4} deg, heading {:.4} deg; {} outlier row(s) left out (red)",
-                j.noise.ahrs_tilt.to_degrees(),
-                j.noise.ahrs_heading.to_degrees(),
-                j.outliers.len()
-            ),
-            (None, Some(p)) => format!(
-                "C_t^b from the circle normals; raw direction-cosine matrix off orthogonal by {:.5}",
-                p.orthogonality_residual
-            ),
-            _ => String::new(),
-        };
         parts[0]
             .draw(&Text::new(sub, (15, 44), (FONT, 15).into_font()))
             .map_err(err)?;
-        draw_circles(&parts[1], &circles)?;
-        draw_circle_residuals(&parts[2], &circles)?;
-        draw_row_residuals(&parts[3], &rows)?;
-        draw_scatter(&parts[4], &scatter)?;
+        draw_circles(&parts[1], circles)?;
+        draw_circle_residuals(&parts[2], circles)?;
+        draw_row_residuals(&parts[3], rows)?;
+        draw_scatter(&parts[4], scatter)?;
         root.present().map_err(err)?;
     }
     Ok(svg)

@@ -1,5 +1,6 @@
 //! `trackfuse check-config FILE`.
 
+use crate::config::line_column;
 use crate::error::CliError;
 use std::path::{Path, PathBuf};
 
@@ -47,12 +48,4 @@ fn password_file_position(text: &str) -> Option<usize> {
     }
     let file: File = toml::from_str(text).ok()?;
     file.mqtt?.password_file.map(|s| s.span().start)
-}
-
-/// 1-based line and column of a byte offset.
-fn line_column(text: &str, offset: usize) -> (usize, usize) {
-    let before = &text[..offset.min(text.len())];
-    let line = before.matches('\n').count() + 1;
-    let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
-    (line, column)
 }

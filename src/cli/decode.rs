@@ -234,12 +234,6 @@ fn decode_ahrs(
     input: &mut Input,
     source: &str,
 ) -> Result<(), CliError> {
-    if !AhrsDecoder::supports(protocol) {
-        return Err(CliError::Usage(format!(
-            "--protocol {}: not decoded by this build",
-            protocol.as_str()
-        )));
-    }
     let mounting = args.mounting.unwrap_or_else(|| protocol.default_mounting());
     let mut decoder = AhrsDecoder::new(protocol, mounting.c_s_b(), args.gravity);
     let stdout = io::stdout().lock();

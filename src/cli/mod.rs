@@ -2,6 +2,7 @@
 
 pub mod calibrate;
 pub mod calibrate_report;
+pub mod calibrate_session;
 pub mod check_config;
 pub mod decode;
 pub mod listen;

@@ -3,11 +3,12 @@
 use crate::error::CliError;
 use crate::files::{AhrsReader, OutputWriter, TrackerReader, TruthReader, TruthRow};
 use crate::plot::{PlotDecimator, PlotPoint, write_replay_plot};
-use crate::replay::{RefusedRows, engine_and_summary, replay_rows};
+use crate::replay::{RefusedKind, RefusedRows, engine_and_summary, replay_rows};
 use anyhow::Context;
 use std::fs::File;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
+use trackfuse_core::engine::EngineConfig;
 use trackfuse_core::filter::TimeOffsetModel;
 use trackfuse_core::fused::Mode;
 use trackfuse_core::time::Timestamp;
@@ -84,66 +85,19 @@ impl TruthTrack {
 
 pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
     let started = std::time::Instant::now();
-    let mut inputs = vec![
-        ("--config", args.config.as_path()),
-        ("--ahrs", args.ahrs.as_path()),
-        ("--tracker", args.tracker.as_path()),
-    ];
-    if let Some(t) = &args.truth {
-        inputs.push(("--truth", t.as_path()));
-    }
-    let mut outputs = vec![("--output", args.output.as_path())];
-    if let Some(p) = &args.plot {
-        outputs.push(("--plot", p.as_path()));
-    }
-    super::refuse_overwriting(&outputs, &inputs)?;
+    refuse_overwriting(args)?;
     let config = crate::config::load(&args.config).map_err(CliError::Input)?;
-    let mut truth = match &args.truth {
-        None => None,
-        Some(path) => {
-            let mut rows = Vec::new();
-            let mut reader = TruthReader::new(open(path)?, path);
-            while let Some(row) = reader.next_row() {
-                if rows.len() == MAX_TRUTH_ROWS {
-                    return Err(CliError::Usage(format!(
-                        "{}: more than {MAX_TRUTH_ROWS} rows, the most a truth file may have (it is held in memory)",
-                        path.display()
-                    )));
-                }
-                rows.push(row?);
-            }
-            Some(TruthTrack { rows, cursor: 0 })
-        }
-    };
+    let mut truth = args.truth.as_deref().map(read_truth).transpose()?;
     let mut ahrs = AhrsReader::new(open(&args.ahrs)?, &args.ahrs);
     let mut tracker = TrackerReader::new(open(&args.tracker)?, &args.tracker, None);
     let out_file = File::create(&args.output)
         .with_context(|| format!("cannot create {}", args.output.display()))?;
     let mut out = OutputWriter::new(out_file)
         .with_context(|| format!("cannot write {}", args.output.display()))?;
-    // A recording says where the daemon's time offset started: a replay
-    // of it starts there too.
-    let recorded = crate::files::estimates::leading_offset(&args.tracker)
-        .map_err(|e| CliError::Input(vec![e]))?;
-    let mut engine_config = config.engine_config();
-    if let Some(r) = recorded {
-        let mut model = config.tracker.time_offset_model(r.offset_s);
-        if model.is_estimated() {
-            if r.sigma_s > 0.0 {
-                model.sigma = r.sigma_s;
-            } else {
-                model = TimeOffsetModel::frozen(model.initial);
-            }
-        }
-        engine_config.time_offset = model;
-    }
+    let (engine_config, recorded_line) = engine_config(&config, &args.tracker)?;
     let offset_start = engine_config.time_offset;
     let (mut engine, mut summary) = engine_and_summary(engine_config, truth.is_some());
-    summary.offset_start = Some((
-        offset_start.initial,
-        offset_start.sigma,
-        recorded.map(|r| r.line),
-    ));
+    summary.offset_start = Some((offset_start.initial, offset_start.sigma, recorded_line));
     let expected = truth.as_ref().map_or(100_000, |t| t.rows.len());
     let mut plot = args
         .plot
@@ -151,20 +105,6 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
         .map(|_| PlotDecimator::new(expected, 20_000));
 
     let mut skipped = RefusedRows::default();
-    let on_refused = |kind, error: crate::error::InputError| {
-        if !args.skip_bad_rows {
-            return Err(CliError::Input(vec![error]));
-        }
-        skipped.add(kind);
-        let n = skipped.total();
-        if n <= MAX_LISTED_SKIPPED {
-            eprintln!("trackfuse: skipped {error}");
-        }
-        if n == MAX_LISTED_SKIPPED {
-            eprintln!("trackfuse: further refused rows are skipped and counted, not listed");
-        }
-        Ok(())
-    };
     replay_rows(
         &mut engine,
         &mut ahrs,
@@ -189,7 +129,7 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
                 });
             }
         },
-        on_refused,
+        |kind, error| skip_or_stop(args.skip_bad_rows, &mut skipped, kind, error),
     )?;
     summary.skipped = skipped;
     out.finish()
@@ -197,13 +137,7 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
     summary.engine = engine.stats();
     summary.estimates = engine.estimates();
     if let (Some(path), Some(p)) = (&args.plot, plot) {
-        let name = args.ahrs.parent().and_then(|d| d.file_name()).map_or_else(
-            || args.ahrs.display().to_string(),
-            |d| d.to_string_lossy().into_owned(),
-        );
-        let title = format!("trackfuse replay: {name}");
-        write_replay_plot(path, &title, &p.points)
-            .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()))?;
+        write_plot(args, path, &p)?;
     }
     if args.quiet {
         return Ok(());
@@ -213,4 +147,95 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
         args.output.display(),
         started.elapsed().as_secs_f64()
     ))
+}
+
+/// Refuses outputs that would overwrite an input (or each other).
+fn refuse_overwriting(args: &ReplayArgs) -> Result<(), CliError> {
+    let mut inputs = vec![
+        ("--config", args.config.as_path()),
+        ("--ahrs", args.ahrs.as_path()),
+        ("--tracker", args.tracker.as_path()),
+    ];
+    if let Some(t) = &args.truth {
+        inputs.push(("--truth", t.as_path()));
+    }
+    let mut outputs = vec![("--output", args.output.as_path())];
+    if let Some(p) = &args.plot {
+        outputs.push(("--plot", p.as_path()));
+    }
+    super::refuse_overwriting(&outputs, &inputs)
+}
+
+/// The truth file, read into memory (at most [`MAX_TRUTH_ROWS`] rows).
+fn read_truth(path: &Path) -> Result<TruthTrack, CliError> {
+    let mut rows = Vec::new();
+    let mut reader = TruthReader::new(open(path)?, path);
+    while let Some(row) = reader.next_row() {
+        if rows.len() == MAX_TRUTH_ROWS {
+            return Err(CliError::Usage(format!(
+                "{}: more than {MAX_TRUTH_ROWS} rows, the most a truth file may have (it is held in memory)",
+                path.display()
+            )));
+        }
+        rows.push(row?);
+    }
+    Ok(TruthTrack { rows, cursor: 0 })
+}
+
+/// The engine's config, its time offset starting where the recording
+/// `tracker` (a T.csv) says the daemon's started, if it says; and the line
+/// that said so.
+fn engine_config(
+    config: &crate::config::Config,
+    tracker: &Path,
+) -> Result<(EngineConfig, Option<usize>), CliError> {
+    let recorded =
+        crate::files::estimates::leading_offset(tracker).map_err(|e| CliError::Input(vec![e]))?;
+    let mut engine_config = config.engine_config();
+    if let Some(r) = recorded {
+        let mut model = config.tracker.time_offset_model(r.offset_s);
+        if model.is_estimated() {
+            if r.sigma_s > 0.0 {
+                model.sigma = r.sigma_s;
+            } else {
+                model = TimeOffsetModel::frozen(model.initial);
+            }
+        }
+        engine_config.time_offset = model;
+    }
+    Ok((engine_config, recorded.map(|r| r.line)))
+}
+
+/// A row the engine refuses: an error, or with `--skip-bad-rows` counted
+/// in `skipped` (and listed on stderr, the first [`MAX_LISTED_SKIPPED`]).
+fn skip_or_stop(
+    skip_bad_rows: bool,
+    skipped: &mut RefusedRows,
+    kind: RefusedKind,
+    error: crate::error::InputError,
+) -> Result<(), CliError> {
+    if !skip_bad_rows {
+        return Err(CliError::Input(vec![error]));
+    }
+    skipped.add(kind);
+    let n = skipped.total();
+    if n <= MAX_LISTED_SKIPPED {
+        eprintln!("trackfuse: skipped {error}");
+    }
+    if n == MAX_LISTED_SKIPPED {
+        eprintln!("trackfuse: further refused rows are skipped and counted, not listed");
+    }
+    Ok(())
+}
+
+/// `--plot`: the track, titled with the recording's directory name.
+fn write_plot(args: &ReplayArgs, path: &Path, plot: &PlotDecimator) -> Result<(), CliError> {
+    let name = args.ahrs.parent().and_then(|d| d.file_name()).map_or_else(
+        || args.ahrs.display().to_string(),
+        |d| d.to_string_lossy().into_owned(),
+    );
+    let title = format!("trackfuse replay: {name}");
+    write_replay_plot(path, &title, &plot.points)
+        .map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()))?;
+    Ok(())
 }

@@ -168,62 +168,92 @@ fn hz(v: f64) -> String {
     }
 }
 
-/// The table a person reads.
+/// The table a person reads: one row per line, in a fixed order (the
+/// estimates and recording rows only when there is something to say).
 pub fn summary(samples: &[Sample]) -> String {
     let m = Metrics::new(samples);
     let mut out = String::with_capacity(1024);
-    let version = m
-        .family("trackfuse_build_info")
-        .find_map(|s| s.label("version"))
-        .unwrap_or("?");
     let mode = m
         .family("trackfuse_mode")
         .find(|s| s.value == 1.0)
         .and_then(|s| s.label("mode"))
         .unwrap_or("?");
-    let row = |out: &mut String, key: &str, value: String| {
+    let mut row = |key: &str, value: String| {
         let _ = writeln!(out, "{key:<14}{value}");
     };
+    row("daemon", daemon_row(&m));
+    row("mode", mode_row(&m, mode));
+    row("position", position_row(&m, mode));
+    row("sigma", sigma_row(&m));
+    row("ahrs", ahrs_row(&m));
+    if let Some(estimates) = estimates_row(&m) {
+        row("estimates", estimates);
+    }
+    row("tracker", tracker_row(&m));
+    row("telegrams", telegrams_row(&m));
     row(
-        &mut out,
-        "daemon",
-        format!(
-            "trackfuse {version}, up {}",
-            duration(m.one("trackfuse_uptime_seconds"))
-        ),
+        "mode changes",
+        nonzero(&m, "trackfuse_mode_transitions_total", |s| {
+            format!(
+                "{}->{}",
+                s.label("from").unwrap_or("?"),
+                s.label("to").unwrap_or("?")
+            )
+        }),
     );
     row(
-        &mut out,
-        "mode",
-        format!(
-            "{mode} (last fix {} ago, estimate {} old)",
-            duration(m.one("trackfuse_fix_age_seconds")),
-            duration(m.one("trackfuse_estimate_age_seconds"))
-        ),
+        "drops",
+        nonzero(&m, "trackfuse_dropped_total", |s| {
+            s.label("reason").unwrap_or("?").to_string()
+        }),
     );
-    let axis = |name, a| m.get(name, &[("axis", a)]);
-    let position = if mode == "invalid" {
-        "-".to_string()
-    } else {
-        format!(
-            "x {:.6} y {:.6} z {:.6} m",
-            axis("trackfuse_position_meters", "x"),
-            axis("trackfuse_position_meters", "y"),
-            axis("trackfuse_position_meters", "z")
-        )
-    };
-    row(&mut out, "position", position);
-    row(
-        &mut out,
-        "sigma",
-        format!(
-            "{} horizontal (x {}, y {}, z {})",
-            mm(m.one("trackfuse_sigma_horizontal_meters")),
-            mm(axis("trackfuse_sigma_meters", "x")),
-            mm(axis("trackfuse_sigma_meters", "y")),
-            mm(axis("trackfuse_sigma_meters", "z"))
-        ),
-    );
+    if let Some(recording) = recording_row(&m) {
+        row("recording", recording);
+    }
+    row("innovations", innovations_row(&m));
+    row("filter", filter_row(&m));
+    out
+}
+
+fn daemon_row(m: &Metrics) -> String {
+    let version = m
+        .family("trackfuse_build_info")
+        .find_map(|s| s.label("version"))
+        .unwrap_or("?");
+    format!(
+        "trackfuse {version}, up {}",
+        duration(m.one("trackfuse_uptime_seconds"))
+    )
+}
+
+fn mode_row(m: &Metrics, mode: &str) -> String {
+    format!(
+        "{mode} (last fix {} ago, estimate {} old)",
+        duration(m.one("trackfuse_fix_age_seconds")),
+        duration(m.one("trackfuse_estimate_age_seconds"))
+    )
+}
+
+fn position_row(m: &Metrics, mode: &str) -> String {
+    if mode == "invalid" {
+        return "-".to_string();
+    }
+    let axis = |a| m.get("trackfuse_position_meters", &[("axis", a)]);
+    format!("x {:.6} y {:.6} z {:.6} m", axis("x"), axis("y"), axis("z"))
+}
+
+fn sigma_row(m: &Metrics) -> String {
+    let axis = |a| m.get("trackfuse_sigma_meters", &[("axis", a)]);
+    format!(
+        "{} horizontal (x {}, y {}, z {})",
+        mm(m.one("trackfuse_sigma_horizontal_meters")),
+        mm(axis("x")),
+        mm(axis("y")),
+        mm(axis("z"))
+    )
+}
+
+fn ahrs_row(m: &Metrics) -> String {
     let mut ahrs = format!(
         "{}, {}, {} samples",
         hz(m.one("trackfuse_ahrs_rate_hertz")),
@@ -248,99 +278,86 @@ pub fn summary(samples: &[Sample]) -> String {
             }
         );
     }
-    row(&mut out, "ahrs", ahrs);
-    // The filter's estimates (NaN from a daemon without them, or before
-    // the first fix: then nothing is claimed).
+    ahrs
+}
+
+/// The filter's estimates; `None` (NaN from a daemon without them, or
+/// before the first fix) claims nothing.
+fn estimates_row(m: &Metrics) -> Option<String> {
     let latency = m.one("trackfuse_tracker_latency_seconds");
-    if latency.is_finite() {
-        let sigma = m.one("trackfuse_tracker_latency_sigma_seconds");
-        row(
-            &mut out,
-            "estimates",
-            format!(
-                "tracker latency {:.3} ms ({}), AHRS heading error {:+.3} deg (1 sigma {:.3} deg), accelerometer noise {:.0} ug/sqrt(Hz) (configured {:.0})",
-                latency * 1e3,
-                if sigma > 0.0 {
-                    format!(
-                        "1 sigma {:.3} ms{}",
-                        sigma * 1e3,
-                        if sigma > crate::service::status::LATENCY_SETTLED_SIGMA_S {
-                            ", settling"
-                        } else {
-                            ""
-                        }
-                    )
-                } else {
-                    "held".to_string()
-                },
-                m.one("trackfuse_ahrs_heading_error_degrees"),
-                m.one("trackfuse_ahrs_heading_error_sigma_degrees"),
-                m.get(
-                    "trackfuse_accel_noise_ug_per_rthz",
-                    &[("density", "in_use")]
-                ),
-                m.get(
-                    "trackfuse_accel_noise_ug_per_rthz",
-                    &[("density", "configured")]
-                ),
-            ),
-        );
+    if !latency.is_finite() {
+        return None;
     }
-    row(
-        &mut out,
-        "tracker",
-        format!(
-            "{}, {}, {} reports",
-            hz(m.one("trackfuse_tracker_rate_hertz")),
-            if m.one("trackfuse_tracker_connected") == 1.0 {
-                "connected"
-            } else {
-                "not connected"
-            },
-            m.one("trackfuse_tracker_reports_total")
-        ),
-    );
-    row(
-        &mut out,
-        "telegrams",
-        format!(
-            "{:.0}/s, {} subscribers + {} static destinations, {} sent",
-            m.one("trackfuse_telegram_rate_hertz"),
-            m.one("trackfuse_subscribers"),
-            m.one("trackfuse_static_destinations"),
-            m.one("trackfuse_telegrams_sent_total")
-        ),
-    );
-    let nonzero = |family: &str, label: fn(&Sample) -> String| {
-        let list: Vec<String> = m
-            .family(family)
-            .filter(|s| s.value > 0.0)
-            .map(|s| format!("{} {}", label(s), s.value))
-            .collect();
-        if list.is_empty() {
-            "none".to_string()
-        } else {
-            list.join(", ")
-        }
-    };
-    row(
-        &mut out,
-        "mode changes",
-        nonzero("trackfuse_mode_transitions_total", |s| {
+    let sigma = m.one("trackfuse_tracker_latency_sigma_seconds");
+    Some(format!(
+        "tracker latency {:.3} ms ({}), AHRS heading error {:+.3} deg (1 sigma {:.3} deg), accelerometer noise {:.0} ug/sqrt(Hz) (configured {:.0})",
+        latency * 1e3,
+        if sigma > 0.0 {
             format!(
-                "{}->{}",
-                s.label("from").unwrap_or("?"),
-                s.label("to").unwrap_or("?")
+                "1 sigma {:.3} ms{}",
+                sigma * 1e3,
+                if sigma > crate::service::status::LATENCY_SETTLED_SIGMA_S {
+                    ", settling"
+                } else {
+                    ""
+                }
             )
-        }),
-    );
-    row(
-        &mut out,
-        "drops",
-        nonzero("trackfuse_dropped_total", |s| {
-            s.label("reason").unwrap_or("?").to_string()
-        }),
-    );
+        } else {
+            "held".to_string()
+        },
+        m.one("trackfuse_ahrs_heading_error_degrees"),
+        m.one("trackfuse_ahrs_heading_error_sigma_degrees"),
+        m.get(
+            "trackfuse_accel_noise_ug_per_rthz",
+            &[("density", "in_use")]
+        ),
+        m.get(
+            "trackfuse_accel_noise_ug_per_rthz",
+            &[("density", "configured")]
+        ),
+    ))
+}
+
+fn tracker_row(m: &Metrics) -> String {
+    format!(
+        "{}, {}, {} reports",
+        hz(m.one("trackfuse_tracker_rate_hertz")),
+        if m.one("trackfuse_tracker_connected") == 1.0 {
+            "connected"
+        } else {
+            "not connected"
+        },
+        m.one("trackfuse_tracker_reports_total")
+    )
+}
+
+fn telegrams_row(m: &Metrics) -> String {
+    format!(
+        "{:.0}/s, {} subscribers + {} static destinations, {} sent",
+        m.one("trackfuse_telegram_rate_hertz"),
+        m.one("trackfuse_subscribers"),
+        m.one("trackfuse_static_destinations"),
+        m.one("trackfuse_telegrams_sent_total")
+    )
+}
+
+/// The samples of `family` above zero, each as its label and value, or
+/// "none".
+fn nonzero(m: &Metrics, family: &str, label: fn(&Sample) -> String) -> String {
+    let list: Vec<String> = m
+        .family(family)
+        .filter(|s| s.value > 0.0)
+        .map(|s| format!("{} {}", label(s), s.value))
+        .collect();
+    if list.is_empty() {
+        "none".to_string()
+    } else {
+        list.join(", ")
+    }
+}
+
+/// The recorders that run; `None` when none does.
+fn recording_row(m: &Metrics) -> Option<String> {
     let recording: Vec<String> = m
         .family("trackfuse_record_ok")
         .map(|s| {
@@ -357,11 +374,12 @@ pub fn summary(samples: &[Sample]) -> String {
             )
         })
         .collect();
-    if !recording.is_empty() {
-        row(&mut out, "recording", recording.join(", "));
-    }
+    (!recording.is_empty()).then(|| recording.join(", "))
+}
+
+fn innovations_row(m: &Metrics) -> String {
     let count = m.one("trackfuse_fix_nis_count");
-    let innovations = if count > 0.0 {
+    if count > 0.0 {
         let below_95 = m.get("trackfuse_fix_nis_bucket", &[("le", "7.815")]);
         let recent = m.one("trackfuse_fix_nis_recent_mean");
         format!(
@@ -376,20 +394,17 @@ pub fn summary(samples: &[Sample]) -> String {
         )
     } else {
         "no fixes through the gate yet".to_string()
-    };
-    row(&mut out, "innovations", innovations);
-    row(
-        &mut out,
-        "filter",
-        format!(
-            "{} fixes used, {} reacquisitions, {} resets, {} late fixes rewound",
-            m.one("trackfuse_fixes_accepted_total"),
-            m.one("trackfuse_reacquisitions_total"),
-            m.one("trackfuse_filter_resets_total"),
-            m.one("trackfuse_late_fixes_rewound_total")
-        ),
-    );
-    out
+    }
+}
+
+fn filter_row(m: &Metrics) -> String {
+    format!(
+        "{} fixes used, {} reacquisitions, {} resets, {} late fixes rewound",
+        m.one("trackfuse_fixes_accepted_total"),
+        m.one("trackfuse_reacquisitions_total"),
+        m.one("trackfuse_filter_resets_total"),
+        m.one("trackfuse_late_fixes_rewound_total")
+    )
 }
 
 #[cfg(test)]

@@ -208,60 +208,18 @@ impl<W: Write> CaptureWriter<W> {
 /// first error: a capture is a recording, and a damaged one should be
 /// looked at, not half-used.
 pub fn read_capture(mut input: impl BufRead, file: &Path) -> Result<Capture, InputError> {
-    let err = |line: usize, column: usize, field: &str, message: String| InputError {
-        location: Location::new(file, line, column),
-        field: field.to_string(),
-        message,
-    };
-    let mut source = None;
-    let mut protocol = None;
-    let mut comments = Vec::new();
+    let mut header = Header::default();
     let mut records: Vec<CaptureRecord> = Vec::new();
     let mut buf = Vec::with_capacity(32 + 3 * MAX_DATA_PER_RECORD);
     let mut size: u64 = 0;
     for n in 1.. {
-        // Line by line, each bounded, the whole bounded: `/dev/zero` or a
-        // 300 MB line is an error, not memory without end.
-        buf.clear();
-        let len = match read_line_limited(&mut input, &mut buf, MAX_LINE_BYTES + 2) {
-            Ok(Some(0)) => break,
-            Ok(Some(len)) => len,
-            Ok(None) => {
-                return Err(err(
-                    n,
-                    MAX_LINE_BYTES + 1,
-                    "",
-                    format!("line longer than {MAX_LINE_BYTES} bytes: not a capture record"),
-                ));
-            }
-            Err(e) => return Err(err(n, 1, "", format!("cannot read: {e}"))),
+        let Some(line) = next_line(&mut input, &mut buf, &mut size, n, file)? else {
+            break;
         };
-        size += len as u64;
-        if size > MAX_CAPTURE_BYTES {
-            return Err(err(
-                n,
-                1,
-                "",
-                format!(
-                    "the capture is larger than {MAX_CAPTURE_BYTES} bytes (1 GiB), the most read into memory; split it, or decode its bytes as a raw stream"
-                ),
-            ));
-        }
-        let line = std::str::from_utf8(&buf)
-            .map_err(|_| err(n, 1, "", "invalid UTF-8; expected text".to_string()))?;
-        let line = line.strip_suffix('\n').unwrap_or(line);
-        let line = line.strip_suffix('\r').unwrap_or(line);
-        if line.len() > MAX_LINE_BYTES {
-            return Err(err(
-                n,
-                MAX_LINE_BYTES + 1,
-                "",
-                format!("line longer than {MAX_LINE_BYTES} bytes: not a capture record"),
-            ));
-        }
         if n == 1 {
             if line != CAPTURE_MAGIC {
-                return Err(err(
+                return Err(error_at(
+                    file,
                     1,
                     1,
                     "",
@@ -273,104 +231,195 @@ pub fn read_capture(mut input: impl BufRead, file: &Path) -> Result<Capture, Inp
             continue;
         }
         if let Some(comment) = line.strip_prefix('#') {
-            let comment = comment.strip_prefix(' ').unwrap_or(comment);
-            if records.is_empty()
-                && source.is_none()
-                && let Some(s) = comment.strip_prefix("source ")
-            {
-                source = Some(match s.trim() {
-                    "ahrs" => CaptureSource::Ahrs,
-                    "tracker" => CaptureSource::Tracker,
-                    other => {
-                        return Err(err(
-                            n,
-                            10,
-                            "source",
-                            format!("{other:?}: expected ahrs or tracker"),
-                        ));
-                    }
-                });
-                continue;
-            }
-            if records.is_empty()
-                && protocol.is_none()
-                && let Some(p) = comment.strip_prefix("protocol ")
-            {
-                protocol = Some(p.trim().to_string());
-                continue;
-            }
+            // Only the header's `#` lines count; later ones are skipped.
             if records.is_empty() {
-                comments.push(comment.to_string());
+                header.note(comment, n, file)?;
             }
             continue;
         }
         if line.trim().is_empty() {
             continue;
         }
-        let (t_text, rest) = line.split_once(' ').unwrap_or((line, ""));
-        let t = parse_seconds(t_text)
-            .map_err(|e| format!("{t_text:?}: {e}"))
-            .and_then(|t| check_time_range(t).map_err(|e| format!("{t_text} {e}")))
-            .map_err(|message| err(n, 1, "t_s", message))?;
-        if let Some(prev) = records.last()
-            && t < prev.t
+        let record = parse_record(line, n, records.last().map(|r| r.t), file)?;
+        records.push(record);
+    }
+    header.finish(records, file)
+}
+
+fn error_at(file: &Path, line: usize, column: usize, field: &str, message: String) -> InputError {
+    InputError {
+        location: Location::new(file, line, column),
+        field: field.to_string(),
+        message,
+    }
+}
+
+/// Line `n` of the capture into `buf`, without its line end; `None` at
+/// the end. Line by line, each bounded, the whole (`size` so far) bounded:
+/// `/dev/zero` or a 300 MB line is an error, not memory without end.
+fn next_line<'b>(
+    input: &mut impl BufRead,
+    buf: &'b mut Vec<u8>,
+    size: &mut u64,
+    n: usize,
+    file: &Path,
+) -> Result<Option<&'b str>, InputError> {
+    let err = |column: usize, message: String| error_at(file, n, column, "", message);
+    let too_long = || {
+        err(
+            MAX_LINE_BYTES + 1,
+            format!("line longer than {MAX_LINE_BYTES} bytes: not a capture record"),
+        )
+    };
+    buf.clear();
+    let len = match read_line_limited(input, buf, MAX_LINE_BYTES + 2) {
+        Ok(Some(0)) => return Ok(None),
+        Ok(Some(len)) => len,
+        Ok(None) => return Err(too_long()),
+        Err(e) => return Err(err(1, format!("cannot read: {e}"))),
+    };
+    *size += len as u64;
+    if *size > MAX_CAPTURE_BYTES {
+        return Err(err(
+            1,
+            format!(
+                "the capture is larger than {MAX_CAPTURE_BYTES} bytes (1 GiB), the most read into memory; split it, or decode its bytes as a raw stream"
+            ),
+        ));
+    }
+    let line =
+        std::str::from_utf8(buf).map_err(|_| err(1, "invalid UTF-8; expected text".to_string()))?;
+    let line = line.strip_suffix('\n').unwrap_or(line);
+    let line = line.strip_suffix('\r').unwrap_or(line);
+    if line.len() > MAX_LINE_BYTES {
+        return Err(too_long());
+    }
+    Ok(Some(line))
+}
+
+/// The header's `#` lines after the magic one: the first `source` and
+/// `protocol` lines, and every other line as a comment.
+#[derive(Default)]
+struct Header {
+    source: Option<CaptureSource>,
+    protocol: Option<String>,
+    comments: Vec<String>,
+}
+
+impl Header {
+    /// Takes the text after the `#` of line `n`.
+    fn note(&mut self, comment: &str, n: usize, file: &Path) -> Result<(), InputError> {
+        let comment = comment.strip_prefix(' ').unwrap_or(comment);
+        if self.source.is_none()
+            && let Some(s) = comment.strip_prefix("source ")
         {
+            self.source = Some(match s.trim() {
+                "ahrs" => CaptureSource::Ahrs,
+                "tracker" => CaptureSource::Tracker,
+                other => {
+                    return Err(error_at(
+                        file,
+                        n,
+                        10,
+                        "source",
+                        format!("{other:?}: expected ahrs or tracker"),
+                    ));
+                }
+            });
+        } else if self.protocol.is_none()
+            && let Some(p) = comment.strip_prefix("protocol ")
+        {
+            self.protocol = Some(p.trim().to_string());
+        } else {
+            self.comments.push(comment.to_string());
+        }
+        Ok(())
+    }
+
+    /// The capture of these records; an error if a `source` or `protocol`
+    /// line is missing.
+    fn finish(self, records: Vec<CaptureRecord>, file: &Path) -> Result<Capture, InputError> {
+        let source = self
+            .source
+            .ok_or_else(|| error_at(file, 2, 1, "source", "no `# source` line".to_string()))?;
+        let protocol = self
+            .protocol
+            .ok_or_else(|| error_at(file, 3, 1, "protocol", "no `# protocol` line".to_string()))?;
+        Ok(Capture {
+            source,
+            protocol,
+            comments: self.comments,
+            records,
+        })
+    }
+}
+
+/// Record line `n`: its time (not before `prev`, the record above's) and
+/// event.
+fn parse_record(
+    line: &str,
+    n: usize,
+    prev: Option<Timestamp>,
+    file: &Path,
+) -> Result<CaptureRecord, InputError> {
+    let err =
+        |column: usize, field: &str, message: String| error_at(file, n, column, field, message);
+    let (t_text, rest) = line.split_once(' ').unwrap_or((line, ""));
+    let t = parse_seconds(t_text)
+        .map_err(|e| format!("{t_text:?}: {e}"))
+        .and_then(|t| check_time_range(t).map_err(|e| format!("{t_text} {e}")))
+        .map_err(|message| err(1, "t_s", message))?;
+    if let Some(prev) = prev
+        && t < prev
+    {
+        return Err(err(
+            1,
+            "t_s",
+            format!("{t_text} is before the record above ({prev})"),
+        ));
+    }
+    let kind_col = t_text.len() + 2;
+    let (kind, hex) = rest.split_once(' ').unwrap_or((rest, ""));
+    let event = match kind {
+        "open" | "close" if !hex.trim().is_empty() => {
             return Err(err(
-                n,
-                1,
-                "t_s",
-                format!("{t_text} is before the record above ({})", prev.t),
+                kind_col + kind.len() + 1,
+                kind,
+                "unexpected text after the event".to_string(),
             ));
         }
-        let kind_col = t_text.len() + 2;
-        let (kind, hex) = rest.split_once(' ').unwrap_or((rest, ""));
-        let event = match kind {
-            "open" | "close" if !hex.trim().is_empty() => {
-                return Err(err(
-                    n,
-                    kind_col + kind.len() + 1,
-                    kind,
-                    "unexpected text after the event".to_string(),
-                ));
-            }
-            "open" => CaptureEvent::Open,
-            "close" => CaptureEvent::Close,
-            "data" => {
-                let mut bytes = Vec::with_capacity(hex.len() / 3 + 1);
-                let mut col = kind_col + kind.len() + 1;
-                for byte in hex.split(' ') {
-                    let ok = byte.len() == 2 && byte.bytes().all(|c| c.is_ascii_hexdigit());
-                    let value = ok.then(|| u8::from_str_radix(byte, 16).ok()).flatten();
-                    match value {
-                        Some(v) => bytes.push(v),
-                        None => {
-                            return Err(err(n, col, "data", format!("{byte:?} is not a hex byte")));
-                        }
-                    }
-                    col += byte.len() + 1;
-                }
-                CaptureEvent::Data(bytes)
-            }
-            other => {
-                return Err(err(
-                    n,
-                    kind_col,
-                    "event",
-                    format!("{other:?}: expected open, close or data"),
-                ));
-            }
-        };
-        records.push(CaptureRecord { t, event });
+        "open" => CaptureEvent::Open,
+        "close" => CaptureEvent::Close,
+        "data" => CaptureEvent::Data(parse_hex(hex, kind_col + kind.len() + 1, &err)?),
+        other => {
+            return Err(err(
+                kind_col,
+                "event",
+                format!("{other:?}: expected open, close or data"),
+            ));
+        }
+    };
+    Ok(CaptureRecord { t, event })
+}
+
+/// The bytes of a `data` record: two-digit hex separated by single
+/// spaces, the first at column `col`.
+fn parse_hex(
+    hex: &str,
+    mut col: usize,
+    err: &impl Fn(usize, &str, String) -> InputError,
+) -> Result<Vec<u8>, InputError> {
+    let mut bytes = Vec::with_capacity(hex.len() / 3 + 1);
+    for byte in hex.split(' ') {
+        let ok = byte.len() == 2 && byte.bytes().all(|c| c.is_ascii_hexdigit());
+        let value = ok.then(|| u8::from_str_radix(byte, 16).ok()).flatten();
+        match value {
+            Some(v) => bytes.push(v),
+            None => return Err(err(col, "data", format!("{byte:?} is not a hex byte"))),
+        }
+        col += byte.len() + 1;
     }
-    let source = source.ok_or_else(|| err(2, 1, "source", "no `# source` line".to_string()))?;
-    let protocol =
-        protocol.ok_or_else(|| err(3, 1, "protocol", "no `# protocol` line".to_string()))?;
-    Ok(Capture {
-        source,
-        protocol,
-        comments,
-        records,
-    })
+    Ok(bytes)
 }
 
 /// Reads the capture at `path`.

@@ -58,11 +58,6 @@ pub struct AhrsSettings {
     pub capture: Option<CaptureTap>,
 }
 
-/// Whether the daemon can read this AHRS protocol.
-pub fn supports(protocol: AhrsProtocol) -> bool {
-    AhrsDecoder::supports(protocol)
-}
-
 fn open(settings: &AhrsSettings) -> io::Result<AsyncFd<TTYPort>> {
     let path = settings.path.to_string_lossy();
     let port = serialport::new(path.as_ref(), settings.baud)

@@ -16,13 +16,15 @@ use std::time::Duration;
 use anyhow::{Context as _, anyhow};
 use tokio::signal::unix::{SignalKind, signal};
 use tokio::sync::{mpsc, watch};
+use tokio::task::JoinHandle;
 
-use crate::config::Config;
+use crate::config::{Config, OutputConfig};
 use crate::error::CliError;
 use crate::service::ahrs_serial::{self, AhrsSettings};
-use crate::service::capture::{CaptureHeaders, CaptureRecorder};
+use crate::service::capture::{CaptureHeaders, CaptureRecorder, CaptureTap};
 use crate::service::clock::HostClock;
 use crate::service::fusion::{FusionSettings, FusionTask};
+use crate::service::mqtt::MqttHandle;
 use crate::service::notify::{Notifier, Watchdog};
 use crate::service::publisher::{self, Publisher};
 use crate::service::recorder::Recorder;
@@ -30,6 +32,7 @@ use crate::service::status::{Status, Totals, status_line};
 use crate::service::tracker_tcp::{self, TrackerSettings};
 use crate::service::{ESTIMATE_CHANNEL, SOURCE_CHANNEL, logging};
 use crate::sim::devices::{DeviceOptions, SimulatedDevices};
+use trackfuse_core::conventions::rotation_angle_between;
 use trackfuse_core::engine::{Engine, Estimates};
 use trackfuse_core::fused::Mode;
 use trackfuse_core::rewind::RewindingEngine;
@@ -90,13 +93,6 @@ pub fn run(config: Config, config_path: &Path) -> Result<(), CliError> {
     let plan =
         plan(&config).map_err(|e| CliError::Usage(format!("{}: {e}", config_path.display())))?;
     logging::init();
-    if !ahrs_serial::supports(config.ahrs.protocol) {
-        return Err(CliError::Usage(format!(
-            "{}: ahrs.protocol {:?} is not supported by this version of the daemon yet; use \"text\" or \"witmotion\"",
-            config_path.display(),
-            config.ahrs.protocol.as_str()
-        )));
-    }
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -117,6 +113,8 @@ fn mac_key() -> anyhow::Result<[u8; 16]> {
     Ok(key)
 }
 
+/// The daemon's life: start every task, serve until SIGTERM or SIGINT
+/// (reloading at SIGHUP), stop them in order.
 async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Result<()> {
     let clock = HostClock::new();
     let status = Arc::new(Status::default());
@@ -125,31 +123,7 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
         Notifier::disabled()
     }));
 
-    let devices = match &config.simulator {
-        Some(sim) => {
-            let options = DeviceOptions {
-                tracker_listen: SocketAddr::from(([127, 0, 0, 1], 0)),
-                tracker_unit: config.tracker.unit,
-                // The simulated devices speak what the config reads, and
-                // the AHRS sits as the config says it is mounted.
-                tracker_protocol: config.tracker.protocol,
-                ahrs_protocol: config.ahrs.protocol,
-                ahrs_c_s_b: config.ahrs.c_s_b(),
-                ..DeviceOptions::default()
-            };
-            let d = SimulatedDevices::from_config(sim, options)
-                .map_err(|e| anyhow!("cannot start the simulated devices: {e}"))?;
-            tracing::info!(
-                "simulator: scenario {:?} (seed {}), AHRS on {}, tracker on {}",
-                sim.scenario,
-                sim.seed,
-                d.ahrs_path().display(),
-                d.tracker_addr()
-            );
-            Some(Arc::new(d))
-        }
-        None => None,
-    };
+    let devices = start_simulated_devices(&config)?;
     let (tracker_addr, ahrs_path) = match &devices {
         Some(d) => (d.tracker_addr(), d.ahrs_path()),
         None => (config.tracker.connect, config.ahrs.device.clone()),
@@ -161,22 +135,103 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
     let publisher = Publisher::new(socket, table, &config.output, clock, status.clone())?;
     let listen = publisher.local_addr()?;
 
-    // A file-size limit (LimitFSIZE=, ulimit -f) sends SIGXFSZ to a write
-    // past it, whose default action kills the process: handled, the write
-    // fails with EFBIG instead, and the recorder counts and retries it
-    // like a full disk.
+    survive_file_size_limit()?;
+    let recorders = start_recorders(&config, &plan, &config_path, &status)?;
+    let sources = Sources {
+        tracker_addr,
+        ahrs_path,
+    };
+    let shared = Shared {
+        clock,
+        status: status.clone(),
+        notifier: notifier.clone(),
+    };
+    let (tasks, capture) = spawn_tasks(&config, &plan, &shared, publisher, recorders, &sources)?;
+    log_running(&config, &sources, listen);
+
+    // READY=1 once every task runs: the UDP socket is bound (above), and
+    // one yield lets the source tasks make their first attempt (the AHRS
+    // device opened or found missing, the tracker connection started; its
+    // outcome is not awaited: an absent tracker is not a failed start).
+    tokio::task::yield_now().await;
+    notifier.ready(&format!("running: telegrams on {listen}"));
+    let status_task = tokio::spawn(status_loop(
+        status.clone(),
+        clock,
+        devices.clone(),
+        notifier.clone(),
+    ));
+
+    serve_signals(config, &config_path, &tasks, &notifier, listen).await?;
+    notifier.stopping();
+    stop(tasks, status_task, capture, devices).await;
+    Ok(())
+}
+
+/// `[simulator]`: the simulated devices, started, or `None` to use the
+/// configured ones.
+fn start_simulated_devices(config: &Config) -> anyhow::Result<Option<Arc<SimulatedDevices>>> {
+    let Some(sim) = &config.simulator else {
+        return Ok(None);
+    };
+    let options = DeviceOptions {
+        tracker_listen: SocketAddr::from(([127, 0, 0, 1], 0)),
+        tracker_unit: config.tracker.unit,
+        // The simulated devices speak what the config reads, and the AHRS
+        // sits as the config says it is mounted.
+        tracker_protocol: config.tracker.protocol,
+        ahrs_protocol: config.ahrs.protocol,
+        ahrs_c_s_b: config.ahrs.c_s_b(),
+        ..DeviceOptions::default()
+    };
+    let d = SimulatedDevices::from_config(sim, options)
+        .map_err(|e| anyhow!("cannot start the simulated devices: {e}"))?;
+    tracing::info!(
+        "simulator: scenario {:?} (seed {}), AHRS on {}, tracker on {}",
+        sim.scenario,
+        sim.seed,
+        d.ahrs_path().display(),
+        d.tracker_addr()
+    );
+    Ok(Some(Arc::new(d)))
+}
+
+/// A file-size limit (LimitFSIZE=, ulimit -f) sends SIGXFSZ to a write
+/// past it, whose default action kills the process: handled, the write
+/// fails with EFBIG instead, and the recorder counts and retries it like a
+/// full disk.
+fn survive_file_size_limit() -> anyhow::Result<()> {
     let mut xfsz =
         signal(SignalKind::from_raw(nix::libc::SIGXFSZ)).context("cannot handle SIGXFSZ")?;
     tokio::spawn(async move { while xfsz.recv().await.is_some() {} });
+    Ok(())
+}
 
-    // The recorders make their session directory on their own threads: a
-    // directory that cannot be made is their warning and a health gauge,
-    // never a reason not to start.
+/// What `[record]` asks for, running on threads of their own.
+struct Recorders {
+    /// A.csv and T.csv, written with what the fusion task hands it.
+    fused: Option<Recorder>,
+    /// The device captures (`raw = true`) and the taps the two sources
+    /// write their reads into.
+    capture: Option<CaptureRecorder>,
+    ahrs_tap: Option<CaptureTap>,
+    tracker_tap: Option<CaptureTap>,
+}
+
+/// Starts the recorders. They make their session directory on their own
+/// threads: a directory that cannot be made is their warning and a health
+/// gauge, never a reason not to start.
+fn start_recorders(
+    config: &Config,
+    plan: &Plan,
+    config_path: &Path,
+    status: &Arc<Status>,
+) -> anyhow::Result<Recorders> {
     let session = config
         .record
         .as_ref()
         .map(|r| Arc::new(crate::service::recording::Session::new(&r.dir)));
-    let recorder = match &session {
+    let fused = match &session {
         Some(session) => {
             let provenance = format!(
                 "recorded by trackfuse {} run --config {}; times are the daemon's (UNIX s on the monotonic clock)",
@@ -214,7 +269,59 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
         }
         _ => (None, None, None),
     };
+    Ok(Recorders {
+        fused,
+        capture,
+        ahrs_tap,
+        tracker_tap,
+    })
+}
 
+/// Where the sources read from: the configured devices, or the simulated
+/// ones.
+struct Sources {
+    tracker_addr: SocketAddr,
+    ahrs_path: PathBuf,
+}
+
+/// What every task is given: the host clock, the counters, systemd.
+struct Shared {
+    clock: HostClock,
+    status: Arc<Status>,
+    notifier: Arc<Notifier>,
+}
+
+/// The running tasks, and the senders a reload goes through.
+struct Tasks {
+    publisher: JoinHandle<()>,
+    /// Ends when its channel closes, handing back the recorder.
+    fusion: JoinHandle<Option<Recorder>>,
+    tracker: JoinHandle<()>,
+    ahrs: JoinHandle<()>,
+    /// Held for the daemon's life (the endpoint ends with the runtime).
+    _health: Option<JoinHandle<()>>,
+    mqtt: Option<MqttHandle>,
+    fusion_reload: watch::Sender<FusionSettings>,
+    output_reload: watch::Sender<OutputConfig>,
+}
+
+/// Spawns the fusion task, the publisher, the two sources, the health
+/// endpoint and the MQTT publisher; returns them and the capture recorder
+/// (finished at the stop).
+fn spawn_tasks(
+    config: &Config,
+    plan: &Plan,
+    shared: &Shared,
+    publisher: Publisher,
+    recorders: Recorders,
+    sources: &Sources,
+) -> anyhow::Result<(Tasks, Option<CaptureRecorder>)> {
+    let Shared {
+        clock,
+        status,
+        notifier,
+    } = shared;
+    let clock = *clock;
     let (source_tx, source_rx) = mpsc::channel(SOURCE_CHANNEL);
     let (estimate_tx, estimate_rx) = mpsc::channel(ESTIMATE_CHANNEL);
     let engine = RewindingEngine::new(Engine::new(plan.engine.clone()));
@@ -225,7 +332,7 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
         clock,
         status.clone(),
         estimate_tx,
-        recorder,
+        recorders.fused,
         plan.fusion.period,
     )
     .with_reload(fusion_reload_rx)
@@ -236,20 +343,20 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
     let publisher_task = tokio::spawn(publisher.run(estimate_rx));
     let fusion_task = tokio::spawn(fusion.run(source_rx));
     let tracker = TrackerSettings {
-        connect: tracker_addr,
+        connect: sources.tracker_addr,
         protocol: config.tracker.protocol,
         unit: config.tracker.unit,
         latency_ns: plan.tracker_latency_ns,
-        capture: tracker_tap,
+        capture: recorders.tracker_tap,
     };
     let ahrs = AhrsSettings {
-        path: ahrs_path.clone(),
+        path: sources.ahrs_path.clone(),
         baud: config.ahrs.baud,
         c_s_b: config.ahrs.c_s_b(),
         latency_ns: plan.ahrs_latency_ns,
         protocol: config.ahrs.protocol,
         gravity: plan.engine.earth.gravity,
-        capture: ahrs_tap,
+        capture: recorders.ahrs_tap,
     };
     let tracker_task = tokio::spawn(tracker_tcp::run(
         tracker,
@@ -258,7 +365,7 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
         status.clone(),
     ));
     let ahrs_task = tokio::spawn(ahrs_serial::run(ahrs, source_tx, clock, status.clone()));
-    let _health = crate::service::health::start(
+    let health = crate::service::health::start(
         config.health.as_ref(),
         status.clone(),
         clock,
@@ -268,13 +375,27 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
         Some(m) => Some(crate::service::mqtt::start(m, status.clone(), clock)?),
         None => None,
     };
+    let tasks = Tasks {
+        publisher: publisher_task,
+        fusion: fusion_task,
+        tracker: tracker_task,
+        ahrs: ahrs_task,
+        _health: health,
+        mqtt,
+        fusion_reload,
+        output_reload,
+    };
+    Ok((tasks, recorders.capture))
+}
 
+/// The line that says the daemon runs, and with what.
+fn log_running(config: &Config, sources: &Sources, listen: SocketAddr) {
     tracing::info!(
         "trackfuse {} running: AHRS {} ({} baud), tracker {}, telegrams on {} at {} Hz{}{}",
         env!("CARGO_PKG_VERSION"),
-        ahrs_path.display(),
+        sources.ahrs_path.display(),
         config.ahrs.baud,
-        tracker_addr,
+        sources.tracker_addr,
         listen,
         config.output.rate_hz,
         if config.output.auth_key.is_some() {
@@ -282,23 +403,20 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
         } else {
             ""
         },
-        static_destinations(&config)
+        static_destinations(config)
     );
+}
 
-    // READY=1 once every task runs: the UDP socket is bound (above), and
-    // one yield lets the source tasks make their first attempt (the AHRS
-    // device opened or found missing, the tracker connection started; its
-    // outcome is not awaited: an absent tracker is not a failed start).
-    tokio::task::yield_now().await;
-    notifier.ready(&format!("running: telegrams on {listen}"));
-    let status_task = tokio::spawn(status_loop(
-        status.clone(),
-        clock,
-        devices.clone(),
-        notifier.clone(),
-    ));
+/// Waits for SIGTERM or SIGINT; each SIGHUP in between re-reads the
+/// config file and applies it ([`reload`]). `config` is what runs.
+async fn serve_signals(
+    config: Config,
+    config_path: &Path,
+    tasks: &Tasks,
+    notifier: &Notifier,
+    listen: SocketAddr,
+) -> anyhow::Result<()> {
     let mut running = config;
-
     let mut sigterm = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;
     let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
     let mut sighup = signal(SignalKind::hangup()).context("cannot handle SIGHUP")?;
@@ -310,34 +428,42 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
                 notifier.reloading();
                 // Read and parsed off the runtime's one thread: the
                 // fusion task never waits for the disk.
-                let path = config_path.clone();
+                let path = config_path.to_path_buf();
                 let loaded = tokio::task::spawn_blocking(move || crate::config::load(&path))
                     .await
                     .unwrap_or_else(|e| Err(vec![crate::error::InputError {
-                        location: crate::error::Location::new(&config_path, 0, 0),
+                        location: crate::error::Location::new(config_path, 0, 0),
                         field: String::new(),
                         message: format!("the reload task failed: {e}"),
                     }]));
-                reload(&config_path, loaded, &mut running, &fusion_reload, &output_reload);
+                reload(config_path, loaded, &mut running, &tasks.fusion_reload, &tasks.output_reload);
                 notifier.ready(&format!("running: telegrams on {listen}"));
             }
         }
     }
-    notifier.stopping();
-    // Asked first: OFFLINE goes out to the broker while the rest stops.
-    let mqtt_stopped = mqtt.map(|m| m.stop(Duration::from_millis(500)));
+    Ok(())
+}
 
-    // Stop the sources; the fusion task then ends (its channel closes) and
-    // hands back the recorder, which flushes.
-    tracker_task.abort();
-    ahrs_task.abort();
+/// Stops every task in order: the MQTT publisher asked first (OFFLINE goes
+/// out to the broker while the rest stops), then the sources, so that the
+/// fusion task ends and hands back the recorder, which flushes.
+async fn stop(
+    tasks: Tasks,
+    status_task: JoinHandle<()>,
+    capture: Option<CaptureRecorder>,
+    devices: Option<Arc<SimulatedDevices>>,
+) {
+    let mqtt_stopped = tasks.mqtt.map(|m| m.stop(Duration::from_millis(500)));
+
+    tasks.tracker.abort();
+    tasks.ahrs.abort();
     status_task.abort();
-    let recorder = tokio::time::timeout(Duration::from_millis(300), fusion_task)
+    let recorder = tokio::time::timeout(Duration::from_millis(300), tasks.fusion)
         .await
         .ok()
         .and_then(Result::ok)
         .flatten();
-    publisher_task.abort();
+    tasks.publisher.abort();
     // A recording that could not be completed (the disk still full) is
     // logged with what was lost; it does not make the stop a failure.
     if let Some(r) = recorder {
@@ -361,7 +487,6 @@ async fn serve(config: Config, plan: Plan, config_path: PathBuf) -> anyhow::Resu
             "MQTT: no clean disconnect within 500 ms; the broker will send the last will"
         );
     }
-    Ok(())
 }
 
 /// SIGHUP: takes the re-read config file and applies what can change while
@@ -375,10 +500,46 @@ fn reload(
     loaded: Result<Config, Vec<crate::error::InputError>>,
     running: &mut Config,
     fusion: &watch::Sender<FusionSettings>,
-    output: &watch::Sender<crate::config::OutputConfig>,
+    output: &watch::Sender<OutputConfig>,
 ) {
-    // What a reload applies is planned like a start: a config that would
-    // not start is not applied either.
+    let Some((new, new_plan)) = plan_reload(path, loaded) else {
+        return;
+    };
+    warn_restart_only(&new, running);
+    let mut changed = Vec::new();
+    if new.alignment != running.alignment {
+        let angle = rotation_angle_between(&running.alignment.c_g_n, &new.alignment.c_g_n);
+        changed.push(format!(
+            "alignment (C_g^n turned by {:.4} deg)",
+            angle.to_degrees()
+        ));
+        running.alignment = new.alignment;
+    }
+    apply_output(new.output, running, output, &mut changed);
+    // The new alignment (now running's) and the new output's period.
+    fusion.send_if_modified(|s| {
+        let modified = *s != new_plan.fusion;
+        *s = new_plan.fusion;
+        modified
+    });
+    tracing::info!(
+        "SIGHUP: reloaded {}: {}",
+        path.display(),
+        if changed.is_empty() {
+            "nothing to apply".to_string()
+        } else {
+            format!("applied {}", changed.join(", "))
+        }
+    );
+}
+
+/// The re-read config and its [`Plan`]; `None`, after logging why, when
+/// it does not load or would not start (what a reload applies is planned
+/// like a start).
+fn plan_reload(
+    path: &Path,
+    loaded: Result<Config, Vec<crate::error::InputError>>,
+) -> Option<(Config, Plan)> {
     let planned = loaded.and_then(|c| match plan(&c) {
         Ok(p) => Ok((c, p)),
         Err(e) => Err(vec![crate::error::InputError {
@@ -387,8 +548,8 @@ fn reload(
             message: e,
         }]),
     });
-    let (new, new_plan) = match planned {
-        Ok(c) => c,
+    match planned {
+        Ok(c) => Some(c),
         Err(errors) => {
             // The first few: a file of a million mistakes must not flood
             // the journal.
@@ -404,9 +565,13 @@ fn reload(
                 path.display(),
                 errors.len()
             );
-            return;
+            None
         }
-    };
+    }
+}
+
+/// Names what changed in the file but only a restart applies.
+fn warn_restart_only(new: &Config, running: &Config) {
     let restart_only: Vec<&str> = [
         ("[site]", new.site != running.site),
         ("[fusion]", new.fusion != running.fusion),
@@ -439,17 +604,17 @@ fn reload(
             "reload: output.auth_key_file or its key changed, but every subscriber holds the running key; it stays until a restart"
         );
     }
-    let mut changed = Vec::new();
-    if new.alignment != running.alignment {
-        let turn = new.alignment.c_g_n * running.alignment.c_g_n.transpose();
-        let angle = ((turn.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
-        changed.push(format!(
-            "alignment (C_g^n turned by {:.4} deg)",
-            angle.to_degrees()
-        ));
-        running.alignment = new.alignment;
-    }
-    let mut out = new.output;
+}
+
+/// Hands the publisher the new `[output]`, but for `listen` and the key
+/// (which keep running's), and notes each key that changed in `changed`.
+fn apply_output(
+    new: OutputConfig,
+    running: &mut Config,
+    output: &watch::Sender<OutputConfig>,
+    changed: &mut Vec<String>,
+) {
+    let mut out = new;
     out.listen = running.output.listen;
     out.auth_key_file = running.output.auth_key_file.clone();
     out.auth_key = running.output.auth_key.clone();
@@ -480,21 +645,6 @@ fn reload(
         running.output = out;
         output.send_replace(running.output.clone());
     }
-    // The new alignment (now running's) and the new output's period.
-    fusion.send_if_modified(|s| {
-        let modified = *s != new_plan.fusion;
-        *s = new_plan.fusion;
-        modified
-    });
-    tracing::info!(
-        "SIGHUP: reloaded {}: {}",
-        path.display(),
-        if changed.is_empty() {
-            "nothing to apply".to_string()
-        } else {
-            format!("applied {}", changed.join(", "))
-        }
-    );
 }
 
 fn static_destinations(config: &Config) -> String {

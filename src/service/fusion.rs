@@ -4,16 +4,15 @@
 //! publisher; tracker reports are queued, or applied by rewinding when
 //! they arrive late ([`RewindingEngine`]). While the AHRS is silent (no
 //! sample for [`AHRS_STALE`]) it keeps the stream going on a timer at
-//! `output.rate_hz` (`docs/udp-output.md`, "The live stream"): mode 1 with the "AHRS
-//! stale" flag and the last attitude while fresh fixes arrive (the
-//! position is the newest fix, the velocity the difference of the last
-//! two), mode 0 otherwise. A `lost` report ends that at once; a fix older
-//! than `tracker.timeout_ms` is never sent as mode 1.
+//! `output.rate_hz` (`docs/udp-output.md`, "The live stream") with the
+//! "AHRS stale" flag; what each of those estimates is, the core's
+//! [`AhrsSilentPolicy`] decides (mode 1 from fresh fixes, never from a fix
+//! older than `tracker.timeout_ms`; mode 0 otherwise).
 
 use std::sync::Arc;
 use std::time::Duration;
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Matrix3;
 use tokio::sync::mpsc::{Receiver, Sender};
 use tokio::sync::watch;
 
@@ -24,10 +23,10 @@ use crate::service::ratelimit::RateLimit;
 use crate::service::recorder::{Recorder, Row};
 use crate::service::source::suppressed;
 use crate::service::status::{Metrics, Snapshot, Status};
+use trackfuse_core::ahrs_silent::AhrsSilentPolicy;
 use trackfuse_core::engine::Refused;
 use trackfuse_core::fused::{FusedState, Mode};
 use trackfuse_core::rewind::RewindingEngine;
-use trackfuse_core::samples::TrackerReport;
 use trackfuse_core::time::Timestamp;
 
 /// No AHRS sample for this long: the AHRS counts as silent (flag bit1) and
@@ -69,13 +68,11 @@ pub struct FusionTask {
     out: Sender<Estimate>,
     recorder: Option<Recorder>,
     period: Duration,
-    tracker_timeout_ns: i64,
+    /// Decides what the timer sends while the AHRS is silent.
+    silent: AhrsSilentPolicy,
     last_ahrs_arrival: Option<Timestamp>,
     last_state: Option<FusedState>,
     last_device_t: Option<Timestamp>,
-    /// The newest fix and the one before, while the beam is seen.
-    fix: Option<TrackerReport>,
-    previous_fix: Option<TrackerReport>,
     next_tick: Timestamp,
     refused_ahrs: RateLimit,
     refused_fix: RateLimit,
@@ -99,7 +96,7 @@ impl FusionTask {
         recorder: Option<Recorder>,
         period: Duration,
     ) -> Self {
-        let tracker_timeout_ns = engine.engine().config().tracker_timeout_ns;
+        let silent = AhrsSilentPolicy::new(engine.engine().config());
         Self {
             engine,
             reload: None,
@@ -109,12 +106,10 @@ impl FusionTask {
             out,
             recorder,
             period,
-            tracker_timeout_ns,
+            silent,
             last_ahrs_arrival: None,
             last_state: None,
             last_device_t: None,
-            fix: None,
-            previous_fix: None,
             next_tick: clock.now(),
             refused_ahrs: RateLimit::per_second(),
             refused_fix: RateLimit::per_second(),
@@ -248,16 +243,7 @@ impl FusionTask {
             }
             SourceEvent::Tracker(report) => {
                 let now = self.clock.now();
-                match report.position {
-                    Some(_) => {
-                        self.previous_fix = self.fix;
-                        self.fix = Some(report);
-                    }
-                    None => {
-                        self.fix = None;
-                        self.previous_fix = None;
-                    }
-                }
+                self.silent.on_report(report);
                 match self.engine.on_tracker(report) {
                     Ok(rewound) => {
                         if let Some(r) = &self.recorder {
@@ -320,7 +306,10 @@ impl FusionTask {
         // Stamped on the tick's schedule rather than the wake-up: the
         // timer's own lateness must not make the rate schedule skip a tick.
         let tick = Timestamp(self.next_tick.0.min(now.0));
-        let state = self.timer_estimate(now, tick);
+        let time_offset_s = self.engine.engine().time_offset().map(|(tau, _)| tau);
+        let state = self
+            .silent
+            .estimate(now, tick, self.last_state.as_ref(), time_offset_s);
         Metrics::add(&self.status.metrics.timer_estimates, 1);
         self.publish(state, true);
         self.status.set_snapshot(Snapshot {
@@ -332,56 +321,6 @@ impl FusionTask {
         // The next tick one period on (or now, if the loop fell behind).
         let period = i64::try_from(self.period.as_nanos()).unwrap_or(i64::MAX);
         self.next_tick = Timestamp(self.next_tick.0.saturating_add(period).max(now.0));
-    }
-
-    /// The estimate while the AHRS is silent; `tick` is its time in mode 0.
-    fn timer_estimate(&self, now: Timestamp, tick: Timestamp) -> FusedState {
-        let last_c_b_n = self.last_state.map_or(Matrix3::identity(), |s| s.c_b_n);
-        let fresh = self
-            .fix
-            .filter(|f| now.0 - f.t.0 <= self.tracker_timeout_ns && self.last_state.is_some());
-        if let (Some(fix), Some(z)) = (fresh, fresh.and_then(|f| f.position)) {
-            let cfg = self.engine.engine().config();
-            let sigma = cfg.tracker_noise_m + cfg.tracker_noise_per_m * z.norm();
-            let velocity = match self.previous_fix {
-                Some(TrackerReport {
-                    t,
-                    position: Some(p),
-                }) if fix.t.0 > t.0 && fix.t.0 - t.0 <= self.tracker_timeout_ns => {
-                    (z - p) / fix.t.secs_since(t)
-                }
-                _ => Vector3::zeros(),
-            };
-            // The fix saw the reflector the estimated offset before its
-            // time stamp: that is the estimate's time.
-            let offset_ns = self
-                .engine
-                .engine()
-                .time_offset()
-                .map_or(0, |(tau, _)| (tau * 1e9).round() as i64);
-            return FusedState {
-                t: Timestamp(fix.t.0.saturating_sub(offset_ns)),
-                mode: Mode::Tracker,
-                position: z,
-                velocity,
-                sigma: Vector3::repeat(sigma),
-                c_b_n: last_c_b_n,
-                since_fix_ns: Some(0),
-                reacquired_jump_m: None,
-            };
-        }
-        FusedState {
-            t: tick,
-            mode: Mode::Invalid,
-            position: Vector3::zeros(),
-            velocity: Vector3::zeros(),
-            sigma: Vector3::repeat(f64::INFINITY),
-            c_b_n: Matrix3::identity(),
-            since_fix_ns: self
-                .last_state
-                .and_then(|s| s.since_fix_ns.map(|a| a + (tick.0 - s.t.0))),
-            reacquired_jump_m: None,
-        }
     }
 
     fn publish(&mut self, state: FusedState, ahrs_stale: bool) {

@@ -20,8 +20,7 @@
 //! connection ends otherwise. Refused credentials are logged as such
 //! (rate-limited) and retried like any other failure: never fatal.
 
-use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
+use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -30,8 +29,6 @@ use rumqttc::{
     AsyncClient, ConnectReturnCode, ConnectionError, Event, EventLoop, LastWill, MqttOptions,
     Outgoing, Packet, QoS, TlsConfiguration, Transport,
 };
-use rustls::pki_types::pem::PemObject as _;
-use rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tokio::sync::{Notify, oneshot};
 
 use crate::config::MqttConfig;
@@ -42,6 +39,10 @@ use crate::service::source::suppressed;
 use crate::service::status::Status;
 use trackfuse_core::time::Timestamp;
 use trackfuse_protocol::vda5050::{ConnectionState, Identity, Visualizer};
+
+/// The task's counters; they live in `status` with the daemon's others, so
+/// that `status` (and the health endpoint) need not name this module.
+pub use crate::service::status::MqttMetrics;
 
 /// Requests rumqttc may hold between the publisher and the socket: enough
 /// for a visualization message, a connection message and a disconnect;
@@ -61,21 +62,6 @@ const CONNECT_LOG_PERIOD_NS: i64 = 10_000_000_000;
 /// CONNACK would let a broker that accepts and then drops each connection
 /// (a broken ACL, an overloaded bridge) draw a reconnection every 100 ms.
 pub const STABLE_AFTER: Duration = Duration::from_secs(10);
-
-/// What the task counts (read by the daemon's logs and tests).
-#[derive(Debug, Default)]
-pub struct MqttMetrics {
-    /// `visualization` messages handed to the connection.
-    pub published: AtomicU64,
-    /// Ticks whose estimate was dropped: the broker was unreachable, or
-    /// the request channel full.
-    pub dropped: AtomicU64,
-    pub connected: AtomicBool,
-    /// Connections acknowledged by the broker.
-    pub connects: AtomicU64,
-    /// Attempts or connections that failed.
-    pub connection_errors: AtomicU64,
-}
 
 /// The running task; [`MqttHandle::stop`] ends it.
 pub struct MqttHandle {
@@ -185,46 +171,6 @@ pub fn start(
     })
 }
 
-/// A problem with one of `[mqtt]`'s files: its key (without `mqtt.`) and
-/// what is wrong with it.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct FileProblem {
-    pub key: &'static str,
-    pub message: String,
-}
-
-impl FileProblem {
-    fn new(key: &'static str, message: String) -> Self {
-        Self { key, message }
-    }
-}
-
-impl std::fmt::Display for FileProblem {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "mqtt.{}: {}", self.key, self.message)
-    }
-}
-
-impl std::error::Error for FileProblem {}
-
-/// Reads the password file and loads the TLS files exactly as [`start`]
-/// does, and says what would fail: `check-config` (through the config's
-/// validation) refuses a config whose CA, certificate or key does not
-/// parse, instead of a daemon that starts and fails.
-pub fn check_files(c: &MqttConfig) -> Vec<FileProblem> {
-    let mut problems = Vec::new();
-    if c.username.is_some()
-        && let Some(p) = &c.password_file
-        && let Err(e) = read_password(p)
-    {
-        problems.push(e);
-    }
-    if let Err(e) = tls_config(c) {
-        problems.push(e);
-    }
-    problems
-}
-
 /// Whether the password goes to the broker in clear: a password and no
 /// TLS (`mqtt.tls_ca`).
 pub fn password_in_clear(c: &MqttConfig) -> bool {
@@ -240,105 +186,12 @@ fn mqtt_options(c: &MqttConfig) -> anyhow::Result<MqttOptions> {
     // delivered after it (positions are never sent late).
     o.set_clean_session(true);
     if let Some(user) = &c.username {
-        let password = match &c.password_file {
-            Some(p) => read_password(p)?,
-            None => String::new(),
-        };
-        o.set_credentials(user.clone(), password);
+        o.set_credentials(user.clone(), c.password()?);
     }
-    if let Some(tls) = tls_config(c)? {
+    if let Some(tls) = c.tls_config()? {
         o.set_transport(Transport::Tls(TlsConfiguration::Rustls(Arc::new(tls))));
     }
     Ok(o)
-}
-
-/// The first line of the password file, without its line end.
-fn read_password(path: &Path) -> Result<String, FileProblem> {
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        FileProblem::new(
-            "password_file",
-            format!("cannot read {}: {e}", path.display()),
-        )
-    })?;
-    let line = text.lines().next().unwrap_or("");
-    if line.is_empty() {
-        return Err(FileProblem::new(
-            "password_file",
-            format!(
-                "{} is empty; expected the password on its first line",
-                path.display()
-            ),
-        ));
-    }
-    Ok(line.to_string())
-}
-
-/// rustls with the ring provider, the CA of `tls_ca` as the only root,
-/// and the client certificate when given; `None` without `tls_ca`.
-fn tls_config(c: &MqttConfig) -> Result<Option<rustls::ClientConfig>, FileProblem> {
-    let Some(ca) = &c.tls_ca else {
-        return Ok(None);
-    };
-    let certs =
-        |key: &'static str, path: &Path| -> Result<Vec<CertificateDer<'static>>, FileProblem> {
-            let list = CertificateDer::pem_file_iter(path)
-                .and_then(|i| i.collect::<Result<Vec<_>, _>>())
-                .map_err(|e| {
-                    FileProblem::new(
-                        key,
-                        format!("cannot read certificates from {}: {e}", path.display()),
-                    )
-                })?;
-            if list.is_empty() {
-                return Err(FileProblem::new(
-                    key,
-                    format!("{} holds no PEM certificate", path.display()),
-                ));
-            }
-            Ok(list)
-        };
-    let mut roots = rustls::RootCertStore::empty();
-    for cert in certs("tls_ca", ca)? {
-        roots.add(cert).map_err(|e| {
-            FileProblem::new(
-                "tls_ca",
-                format!("{}: not a usable CA certificate: {e}", ca.display()),
-            )
-        })?;
-    }
-    // rustls 0.23.48 deprecates ring for lacking post-quantum key
-    // exchange; its other provider, aws-lc, needs cmake to build, which a
-    // plain Debian machine lacks. The classical suites are what Mosquitto
-    // and the usual brokers offer.
-    #[allow(deprecated)]
-    let provider = rustls::crypto::ring::default_provider();
-    let builder = rustls::ClientConfig::builder_with_provider(Arc::new(provider))
-        .with_safe_default_protocol_versions()
-        .map_err(|e| FileProblem::new("tls_ca", format!("TLS for [mqtt]: {e}")))?
-        .with_root_certificates(roots);
-    let config = match (&c.tls_cert, &c.tls_key) {
-        (Some(cert), Some(key)) => {
-            let chain = certs("tls_cert", cert)?;
-            let key_der = PrivateKeyDer::from_pem_file(key).map_err(|e| {
-                FileProblem::new(
-                    "tls_key",
-                    format!("cannot read a private key from {}: {e}", key.display()),
-                )
-            })?;
-            builder.with_client_auth_cert(chain, key_der).map_err(|e| {
-                FileProblem::new(
-                    "tls_key",
-                    format!(
-                        "{} and {} (mqtt.tls_cert) do not make a client certificate: {e}",
-                        key.display(),
-                        cert.display()
-                    ),
-                )
-            })?
-        }
-        _ => builder.with_no_client_auth(),
-    };
-    Ok(Some(config))
 }
 
 /// The CONNECTIONBROKEN last will, with the next `connection` headerId.

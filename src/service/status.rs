@@ -47,7 +47,7 @@ pub struct Metrics {
     /// [`RECORD_RAW`].
     pub record: [RecordMetrics; 2],
     /// The MQTT publisher's counters, once it runs (`[mqtt]`).
-    pub mqtt: std::sync::OnceLock<std::sync::Arc<crate::service::mqtt::MqttMetrics>>,
+    pub mqtt: std::sync::OnceLock<std::sync::Arc<MqttMetrics>>,
     pub telegrams_sent: AtomicU64,
     /// Telegrams the socket would not take (send buffer full) or refused.
     pub send_errors: AtomicU64,
@@ -101,6 +101,23 @@ pub struct RecordMetrics {
     /// Rows (records, for the captures) lost to those failures: not
     /// written, and no longer held for a retry.
     pub rows_lost: AtomicU64,
+}
+
+/// What the MQTT publisher (`[mqtt]`, `crate::service::mqtt`) counts:
+/// read by the daemon's logs, the health endpoint and tests. Kept here
+/// with the other counters so that `status` names nothing of the task.
+#[derive(Debug, Default)]
+pub struct MqttMetrics {
+    /// `visualization` messages handed to the connection.
+    pub published: AtomicU64,
+    /// Ticks whose estimate was dropped: the broker was unreachable, or
+    /// the request channel full.
+    pub dropped: AtomicU64,
+    pub connected: AtomicBool,
+    /// Connections acknowledged by the broker.
+    pub connects: AtomicU64,
+    /// Attempts or connections that failed.
+    pub connection_errors: AtomicU64,
 }
 
 /// The newest estimate and what the engine has counted.

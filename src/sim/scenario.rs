@@ -229,6 +229,8 @@ impl Imperfections {
 }
 
 /// The scenario names `simulate --scenario` accepts, with a description.
+/// The names are also `config::SCENARIO_NAMES`, the list the config checks
+/// `simulator.scenario` against (a test below keeps the two the same).
 pub const SCENARIOS: [(&str, &str); 7] = [
     (
         "agv",
@@ -306,10 +308,52 @@ fn agv_trajectory() -> Trajectory {
     }
 }
 
+fn curves_trajectory() -> Trajectory {
+    Trajectory {
+        // Up to about 21 m/s on curves of 100 m to 300 m radius.
+        path: Lissajous {
+            ax: 300.0,
+            wx: 0.06,
+            phx: 0.0,
+            ay: 100.0,
+            wy: 0.12,
+            phy: 0.0,
+        },
+        speed: SpeedProfile {
+            initial_rate: 0.0,
+            changes: vec![(10.0, 4.0, 1.0)],
+        },
+        wobble: Wobble {
+            pitch_amp: 0.5f64.to_radians(),
+            pitch_period: 5.0,
+            roll_amp: 0.4f64.to_radians(),
+            roll_period: 8.0,
+        },
+    }
+}
+
 impl Scenario {
     /// A named scenario (see [`SCENARIOS`]).
     pub fn by_name(name: &str, seed: u64) -> Option<Self> {
-        let base = Self {
+        let base = Self::visible(name, seed);
+        let s = match name {
+            "agv" => Self::agv(base),
+            "demo" => Self::demo(base),
+            "installation" => Self::installation(name, seed)?,
+            "visible" => base,
+            "golden" => Self::golden(base),
+            "outliers" => Self::outliers(base),
+            "curves" => Self::curves(base),
+            _ => return None,
+        };
+        Some(s)
+    }
+
+    /// What every named scenario starts from (and the `visible` one is):
+    /// the AGV's figure of eight at the paper's site and alignment,
+    /// realistic sensors, the beam visible throughout, 60 s.
+    fn visible(name: &str, seed: u64) -> Self {
+        Self {
             name: name.to_string(),
             seed,
             duration_s: 60.0,
@@ -324,138 +368,126 @@ impl Scenario {
             max_dead_reckoning_s: 10.0,
             tracker_timeout_ms: 50.0,
             imperfections: Imperfections::none(),
-        };
-        let s = match name {
-            "agv" => {
-                // Windows of 0.5 to 8 s, each after at least 25 s in view.
-                let durations = [0.5, 8.0, 1.0, 6.0, 2.0, 5.0, 3.0, 4.0, 0.7, 1.5];
-                let kinds = [OcclusionKind::Lost, OcclusionKind::Silent];
-                let occlusions = durations
-                    .iter()
-                    .enumerate()
-                    .map(|(i, &d)| Occlusion {
-                        start_s: 30.0 + 30.0 * i as f64,
-                        end_s: 30.0 + 30.0 * i as f64 + d,
-                        kind: kinds[i % 2],
-                    })
-                    .collect();
-                Self {
-                    duration_s: 330.0,
-                    occlusions,
-                    ..base
-                }
-            }
-            "demo" => Self {
-                occlusions: vec![
-                    Occlusion {
-                        start_s: 15.0,
-                        end_s: 17.0,
-                        kind: OcclusionKind::Lost,
-                    },
-                    Occlusion {
-                        start_s: 30.0,
-                        end_s: 35.0,
-                        kind: OcclusionKind::Silent,
-                    },
-                    Occlusion {
-                        start_s: 45.0,
-                        end_s: 53.0,
-                        kind: OcclusionKind::Lost,
-                    },
-                ],
-                sensors: SensorSpec {
-                    outliers: vec![(25.0, Vector3::new(0.05, 0.0, 0.0))],
-                    ..SensorSpec::realistic()
-                },
-                ..base
-            },
-            "installation" => {
-                let agv = Self::by_name("agv", seed)?;
-                Self {
-                    name: name.to_string(),
-                    sensors: SensorSpec {
-                        heading_wander_deg: None,
-                        ..agv.sensors
-                    },
-                    imperfections: Imperfections::installation(),
-                    ..agv
-                }
-            }
-            "visible" => base,
-            // At rest to 3 s, accelerating to 6 s, then moving; occluded
-            // (beam break reported) 7.0-8.5 s, silent 11.0-11.6 s; one
-            // gross outlier at 10.2 s. Short, and the AHRS at 100 Hz, so
-            // that the golden sessions made of it stay small
-            // (docs/golden.md).
-            "golden" => Self {
-                duration_s: 14.0,
-                occlusions: vec![
-                    Occlusion {
-                        start_s: 7.0,
-                        end_s: 8.5,
-                        kind: OcclusionKind::Lost,
-                    },
-                    Occlusion {
-                        start_s: 11.0,
-                        end_s: 11.6,
-                        kind: OcclusionKind::Silent,
-                    },
-                ],
-                sensors: SensorSpec {
-                    ahrs_rate_hz: 100.0,
-                    outliers: vec![(10.2, Vector3::new(0.05, 0.0, 0.0))],
-                    ..SensorSpec::realistic()
-                },
-                ..base
-            },
-            "outliers" => {
-                let outliers = (1..12)
-                    .map(|i| (5.0 * i as f64 + 0.3, Vector3::new(0.03, -0.04, 0.0)))
-                    .collect();
-                Self {
-                    sensors: SensorSpec {
-                        outliers,
-                        ..SensorSpec::realistic()
-                    },
-                    ..base
-                }
-            }
-            "curves" => Self {
-                duration_s: 50.0,
-                origin_n: Vector3::new(20.0, 10.0, -0.8),
-                trajectory: Trajectory {
-                    // Up to about 21 m/s on curves of 100 m to 300 m radius.
-                    path: Lissajous {
-                        ax: 300.0,
-                        wx: 0.06,
-                        phx: 0.0,
-                        ay: 100.0,
-                        wy: 0.12,
-                        phy: 0.0,
-                    },
-                    speed: SpeedProfile {
-                        initial_rate: 0.0,
-                        changes: vec![(10.0, 4.0, 1.0)],
-                    },
-                    wobble: Wobble {
-                        pitch_amp: 0.5f64.to_radians(),
-                        pitch_period: 5.0,
-                        roll_amp: 0.4f64.to_radians(),
-                        roll_period: 8.0,
-                    },
-                },
-                sensors: SensorSpec::noiseless(),
-                occlusions: vec![Occlusion {
-                    start_s: 10.0,
-                    end_s: 50.0 + 1.0,
+        }
+    }
+
+    fn agv(base: Self) -> Self {
+        // Windows of 0.5 to 8 s, each after at least 25 s in view.
+        let durations = [0.5, 8.0, 1.0, 6.0, 2.0, 5.0, 3.0, 4.0, 0.7, 1.5];
+        let kinds = [OcclusionKind::Lost, OcclusionKind::Silent];
+        let occlusions = durations
+            .iter()
+            .enumerate()
+            .map(|(i, &d)| Occlusion {
+                start_s: 30.0 + 30.0 * i as f64,
+                end_s: 30.0 + 30.0 * i as f64 + d,
+                kind: kinds[i % 2],
+            })
+            .collect();
+        Self {
+            duration_s: 330.0,
+            occlusions,
+            ..base
+        }
+    }
+
+    fn demo(base: Self) -> Self {
+        Self {
+            occlusions: vec![
+                Occlusion {
+                    start_s: 15.0,
+                    end_s: 17.0,
                     kind: OcclusionKind::Lost,
-                }],
-                max_dead_reckoning_s: 60.0,
-                ..base
+                },
+                Occlusion {
+                    start_s: 30.0,
+                    end_s: 35.0,
+                    kind: OcclusionKind::Silent,
+                },
+                Occlusion {
+                    start_s: 45.0,
+                    end_s: 53.0,
+                    kind: OcclusionKind::Lost,
+                },
+            ],
+            sensors: SensorSpec {
+                outliers: vec![(25.0, Vector3::new(0.05, 0.0, 0.0))],
+                ..SensorSpec::realistic()
             },
-            _ => return None,
-        };
-        Some(s)
+            ..base
+        }
+    }
+
+    /// The agv scenario under its own name, with what its config does not
+    /// state.
+    fn installation(name: &str, seed: u64) -> Option<Self> {
+        let agv = Self::by_name("agv", seed)?;
+        Some(Self {
+            name: name.to_string(),
+            sensors: SensorSpec {
+                heading_wander_deg: None,
+                ..agv.sensors
+            },
+            imperfections: Imperfections::installation(),
+            ..agv
+        })
+    }
+
+    /// At rest to 3 s, accelerating to 6 s, then moving; occluded (beam
+    /// break reported) 7.0-8.5 s, silent 11.0-11.6 s; one gross outlier at
+    /// 10.2 s. Short, and the AHRS at 100 Hz, so that the golden sessions
+    /// made of it stay small (docs/golden.md).
+    fn golden(base: Self) -> Self {
+        Self {
+            duration_s: 14.0,
+            occlusions: vec![
+                Occlusion {
+                    start_s: 7.0,
+                    end_s: 8.5,
+                    kind: OcclusionKind::Lost,
+                },
+                Occlusion {
+                    start_s: 11.0,
+                    end_s: 11.6,
+                    kind: OcclusionKind::Silent,
+                },
+            ],
+            sensors: SensorSpec {
+                ahrs_rate_hz: 100.0,
+                outliers: vec![(10.2, Vector3::new(0.05, 0.0, 0.0))],
+                ..SensorSpec::realistic()
+            },
+            ..base
+        }
+    }
+
+    fn outliers(base: Self) -> Self {
+        let outliers = (1..12)
+            .map(|i| (5.0 * i as f64 + 0.3, Vector3::new(0.03, -0.04, 0.0)))
+            .collect();
+        Self {
+            sensors: SensorSpec {
+                outliers,
+                ..SensorSpec::realistic()
+            },
+            ..base
+        }
+    }
+
+    fn curves(base: Self) -> Self {
+        Self {
+            duration_s: 50.0,
+            origin_n: Vector3::new(20.0, 10.0, -0.8),
+            trajectory: curves_trajectory(),
+            sensors: SensorSpec::noiseless(),
+            occlusions: vec![Occlusion {
+                start_s: 10.0,
+                end_s: 50.0 + 1.0,
+                kind: OcclusionKind::Lost,
+            }],
+            max_dead_reckoning_s: 60.0,
+            ..base
+        }
     }
 
     pub fn earth(&self) -> Earth {
@@ -498,144 +530,118 @@ impl Scenario {
 
     /// Generates the recording.
     pub fn run(&self) -> Simulation {
-        let sp = &self.sensors;
-        let mut jitter_rng = Rng::stream(self.seed, 1);
-        let mut drop_rng = Rng::stream(self.seed, 2);
-        let mut accel_rng = Rng::stream(self.seed, 3);
-        let mut attitude_rng = Rng::stream(self.seed, 4);
-        let mut tilt_rng = Rng::stream(self.seed, 5);
-        let mut tracker_rng = Rng::stream(self.seed, 6);
-        let mut bias_rng = Rng::stream(self.seed, 7);
-        // The imperfections draw from streams of their own, so that a
-        // scenario without them is exactly what it was before they existed.
-        let mut heading_rng = Rng::stream(self.seed, 8);
-        let mut vibration_rng = Rng::stream(self.seed, 9);
-        let mut scale_rng = Rng::stream(self.seed, 10);
-        let bias_b = Vector3::new(bias_rng.normal(), bias_rng.normal(), bias_rng.normal())
-            * (sp.accel_bias_mg * 1e-3 * G0);
-        let imp = &self.imperfections;
-        let accel_matrix = imp.accel_matrix(&mut scale_rng);
-        let heading_sigma = imp.heading_wander_deg.to_radians();
-        let mut heading_wander = heading_rng.normal() * heading_sigma;
-        let vibration_sigma = imp.vibration_mg * 1e-3 * G0;
-        let mut vibration = Vector3::new(
-            vibration_rng.normal(),
-            vibration_rng.normal(),
-            vibration_rng.normal(),
-        ) * vibration_sigma;
+        Simulation {
+            tracker: self.tracker_reports(),
+            ..self.ahrs_recording()
+        }
+    }
 
-        let period = 1.0 / sp.ahrs_rate_hz;
+    /// The AHRS samples, their truth and the AHRS's errors (the tracker's
+    /// reports left empty). Each kind of error draws from a random stream
+    /// of its own, so that a scenario without some is otherwise the same.
+    fn ahrs_recording(&self) -> Simulation {
+        let sp = &self.sensors;
+        let mut instants = SampleInstants::new(sp, self.seed);
+        let mut wander = AhrsWander::new(sp, &self.imperfections, self.seed);
+        let mut sensor = AhrsSensor::new(sp, &self.imperfections, self.seed);
         let n = (self.duration_s * sp.ahrs_rate_hz).floor() as usize;
-        let accel_sigma = sp.accel_noise_ug_per_rthz
-            * imp.accel_noise_factor
-            * 1e-6
-            * G0
-            * sp.ahrs_rate_hz.sqrt();
-        let tilt_sigma = sp.tilt_wander_deg.to_radians();
-        let mut tilt = Vector3::new(
-            tilt_rng.normal() * tilt_sigma,
-            tilt_rng.normal() * tilt_sigma,
-            0.0,
-        );
-        let mut ahrs = Vec::with_capacity(n);
-        let mut truth = Vec::with_capacity(n);
-        let mut tilt_errors = Vec::with_capacity(n);
-        let mut heading_errors = Vec::with_capacity(n);
+        let mut sim = Simulation {
+            ahrs: Vec::with_capacity(n),
+            tracker: Vec::new(),
+            truth: Vec::with_capacity(n),
+            tilt_errors: Vec::with_capacity(n),
+            heading_errors: Vec::with_capacity(n),
+            bias_b: sensor.bias_b,
+        };
         let mut last_t: Option<f64> = None;
-        let mut last_ns = i64::MIN;
         for k in 0..n {
-            let jitter = if sp.ahrs_jitter > 0.0 {
-                jitter_rng.range(-sp.ahrs_jitter, sp.ahrs_jitter) * period
-            } else {
-                0.0
-            };
-            let mut ns = (((k as f64) * period + jitter) * 1e9).round() as i64;
-            if sp.ahrs_time_step_ns > 1 {
-                let step = sp.ahrs_time_step_ns;
-                ns = (ns + step / 2).div_euclid(step) * step;
-            }
-            let dropped =
-                sp.ahrs_drop_probability > 0.0 && drop_rng.uniform() < sp.ahrs_drop_probability;
-            if ns <= last_ns || dropped {
+            let Some(ns) = instants.at(k) else {
                 continue;
-            }
-            last_ns = ns;
+            };
             let t = ns as f64 * 1e-9;
-            // Tilt error: exact discretisation of the Gauss-Markov process.
             if let Some(tp) = last_t {
-                let decay = (-(t - tp) / sp.tilt_wander_time_s).exp();
-                let q = tilt_sigma * (1.0 - decay * decay).sqrt();
-                tilt.x = tilt.x * decay + q * tilt_rng.normal();
-                tilt.y = tilt.y * decay + q * tilt_rng.normal();
-                if heading_sigma > 0.0 {
-                    let decay = (-(t - tp) / imp.heading_wander_time_s).exp();
-                    let q = heading_sigma * (1.0 - decay * decay).sqrt();
-                    heading_wander = heading_wander * decay + q * heading_rng.normal();
-                }
-                if vibration_sigma > 0.0 {
-                    let decay = (-(t - tp) / imp.vibration_time_s).exp();
-                    let q = vibration_sigma * (1.0 - decay * decay).sqrt();
-                    vibration = vibration * decay
-                        + Vector3::new(
-                            vibration_rng.normal(),
-                            vibration_rng.normal(),
-                            vibration_rng.normal(),
-                        ) * q;
-                }
+                wander.advance(t - tp);
             }
             last_t = Some(t);
             let tr = self.truth_at(t);
-            // What the AHRS measured: the truth when the sample was true
-            // (its latency), the attitude a little earlier (its lag).
-            let t_true = t - imp.ahrs_latency_s;
-            let (f_true, attitude_true) = if t_true == t && imp.attitude_lag_s == 0.0 {
-                (tr.f_b, tr.attitude)
-            } else {
-                let at = self.truth_at(t_true);
-                let lagged = self.truth_at(t_true - imp.attitude_lag_s).attitude;
-                // The force in b of the instant, seen through the lagged
-                // attitude's b: what a sensor whose orientation output is
-                // late reports against it.
-                (
-                    at.f_b,
-                    if imp.attitude_lag_s == 0.0 {
-                        at.attitude
-                    } else {
-                        lagged
-                    },
-                )
-            };
-            // The AHRS reports C_meas = exp([psi x]) C_true, so that
-            // C_true = (I - [psi x]) C_meas to first order (filter.rs);
-            // psi's third component is the heading error.
-            let heading_error = heading_wander + imp.heading_step(t_true);
-            let psi = Vector3::new(tilt.x, tilt.y, heading_error);
-            let c_meas = Rotation3::new(psi).matrix() * attitude_true.c_b_g();
-            let mut e = Euler::from_c_b_g(&c_meas);
-            e.pitch += attitude_rng.normal() * sp.tilt_noise_deg.to_radians();
-            e.roll += attitude_rng.normal() * sp.tilt_noise_deg.to_radians();
-            e.heading += attitude_rng.normal() * sp.heading_noise_deg.to_radians();
-            let noise = Vector3::new(accel_rng.normal(), accel_rng.normal(), accel_rng.normal())
-                * accel_sigma;
-            let sensed = match accel_matrix {
-                Some(m) => m * f_true,
-                None => f_true,
-            };
-            let f_b = if vibration_sigma > 0.0 {
-                sensed + bias_b + noise + vibration
-            } else {
-                sensed + bias_b + noise
-            };
-            ahrs.push(AhrsSample {
-                t: Timestamp(ns),
-                attitude: e,
-                f_b,
-            });
-            truth.push(tr);
-            tilt_errors.push([tilt.x, tilt.y]);
-            heading_errors.push(heading_error);
+            let (sample, heading_error) = self.measure_ahrs(&mut sensor, &wander, ns, &tr);
+            sim.ahrs.push(sample);
+            sim.truth.push(tr);
+            sim.tilt_errors.push([wander.tilt.x, wander.tilt.y]);
+            sim.heading_errors.push(heading_error);
         }
+        sim
+    }
 
+    /// The AHRS sample stamped `ns` whose truth is `tr`, and its heading
+    /// error.
+    fn measure_ahrs(
+        &self,
+        sensor: &mut AhrsSensor,
+        wander: &AhrsWander,
+        ns: i64,
+        tr: &Truth,
+    ) -> (AhrsSample, f64) {
+        let sp = &self.sensors;
+        let imp = &self.imperfections;
+        let t = ns as f64 * 1e-9;
+        // What the AHRS measured: the truth when the sample was true
+        // (its latency), the attitude a little earlier (its lag).
+        let t_true = t - imp.ahrs_latency_s;
+        let (f_true, attitude_true) = if t_true == t && imp.attitude_lag_s == 0.0 {
+            (tr.f_b, tr.attitude)
+        } else {
+            let at = self.truth_at(t_true);
+            let lagged = self.truth_at(t_true - imp.attitude_lag_s).attitude;
+            // The force in b of the instant, seen through the lagged
+            // attitude's b: what a sensor whose orientation output is
+            // late reports against it.
+            (
+                at.f_b,
+                if imp.attitude_lag_s == 0.0 {
+                    at.attitude
+                } else {
+                    lagged
+                },
+            )
+        };
+        // The AHRS reports C_meas = exp([psi x]) C_true, so that
+        // C_true = (I - [psi x]) C_meas to first order (filter.rs);
+        // psi's third component is the heading error.
+        let heading_error = wander.heading + imp.heading_step(t_true);
+        let psi = Vector3::new(wander.tilt.x, wander.tilt.y, heading_error);
+        let c_meas = Rotation3::new(psi).matrix() * attitude_true.c_b_g();
+        let mut e = Euler::from_c_b_g(&c_meas);
+        let attitude_rng = &mut sensor.attitude_rng;
+        e.pitch += attitude_rng.normal() * sp.tilt_noise_deg.to_radians();
+        e.roll += attitude_rng.normal() * sp.tilt_noise_deg.to_radians();
+        e.heading += attitude_rng.normal() * sp.heading_noise_deg.to_radians();
+        let accel_rng = &mut sensor.accel_rng;
+        let noise = Vector3::new(accel_rng.normal(), accel_rng.normal(), accel_rng.normal())
+            * sensor.accel_sigma;
+        let sensed = match sensor.accel_matrix {
+            Some(m) => m * f_true,
+            None => f_true,
+        };
+        let f_b = if wander.vibration_sigma > 0.0 {
+            sensed + sensor.bias_b + noise + wander.vibration
+        } else {
+            sensed + sensor.bias_b + noise
+        };
+        let sample = AhrsSample {
+            t: Timestamp(ns),
+            attitude: e,
+            f_b,
+        };
+        (sample, heading_error)
+    }
+
+    /// The tracker's reports: fixes with noise and outliers, `lost` or
+    /// nothing in the occlusions.
+    fn tracker_reports(&self) -> Vec<TrackerReport> {
+        let sp = &self.sensors;
+        let imp = &self.imperfections;
+        let mut tracker_rng = Rng::stream(self.seed, 6);
         let mut tracker = Vec::new();
         let tperiod = 1.0 / sp.tracker_rate_hz;
         let m = ((self.duration_s - sp.tracker_phase_s) * sp.tracker_rate_hz).floor() as usize;
@@ -677,14 +683,7 @@ impl Scenario {
                 position: Some(z),
             });
         }
-        Simulation {
-            ahrs,
-            tracker,
-            truth,
-            tilt_errors,
-            heading_errors,
-            bias_b,
-        }
+        tracker
     }
 
     /// The replay config matching this scenario (`docs/config.md`).
@@ -758,6 +757,164 @@ impl Scenario {
     }
 }
 
+/// The AHRS's sample instants: the nominal grid with its jitter, on the
+/// device's time step, less the dropped samples (and any that would not
+/// come after the previous one).
+struct SampleInstants {
+    period: f64,
+    jitter: f64,
+    time_step_ns: i64,
+    drop_probability: f64,
+    jitter_rng: Rng,
+    drop_rng: Rng,
+    last_ns: i64,
+}
+
+impl SampleInstants {
+    fn new(sp: &SensorSpec, seed: u64) -> Self {
+        Self {
+            period: 1.0 / sp.ahrs_rate_hz,
+            jitter: sp.ahrs_jitter,
+            time_step_ns: sp.ahrs_time_step_ns,
+            drop_probability: sp.ahrs_drop_probability,
+            jitter_rng: Rng::stream(seed, 1),
+            drop_rng: Rng::stream(seed, 2),
+            last_ns: i64::MIN,
+        }
+    }
+
+    /// The time stamp of sample `k`, ns; `None` when it is dropped.
+    /// Called for every `k` in order: the jitter and the drop are drawn
+    /// for each, dropped or not.
+    fn at(&mut self, k: usize) -> Option<i64> {
+        let jitter = if self.jitter > 0.0 {
+            self.jitter_rng.range(-self.jitter, self.jitter) * self.period
+        } else {
+            0.0
+        };
+        let mut ns = (((k as f64) * self.period + jitter) * 1e9).round() as i64;
+        if self.time_step_ns > 1 {
+            let step = self.time_step_ns;
+            ns = (ns + step / 2).div_euclid(step) * step;
+        }
+        let dropped =
+            self.drop_probability > 0.0 && self.drop_rng.uniform() < self.drop_probability;
+        if ns <= self.last_ns || dropped {
+            return None;
+        }
+        self.last_ns = ns;
+        Some(ns)
+    }
+}
+
+/// The AHRS's slowly varying errors, each a first-order Gauss-Markov
+/// process: the tilt about east and north, the heading wander, the
+/// vibration in b.
+struct AhrsWander {
+    tilt: Vector3<f64>,
+    tilt_sigma: f64,
+    tilt_time_s: f64,
+    tilt_rng: Rng,
+    heading: f64,
+    heading_sigma: f64,
+    heading_time_s: f64,
+    heading_rng: Rng,
+    vibration: Vector3<f64>,
+    vibration_sigma: f64,
+    vibration_time_s: f64,
+    vibration_rng: Rng,
+}
+
+impl AhrsWander {
+    /// The processes at their first sample, drawn from their stationary
+    /// distributions.
+    fn new(sp: &SensorSpec, imp: &Imperfections, seed: u64) -> Self {
+        let mut tilt_rng = Rng::stream(seed, 5);
+        let mut heading_rng = Rng::stream(seed, 8);
+        let mut vibration_rng = Rng::stream(seed, 9);
+        let heading_sigma = imp.heading_wander_deg.to_radians();
+        let heading = heading_rng.normal() * heading_sigma;
+        let vibration_sigma = imp.vibration_mg * 1e-3 * G0;
+        let vibration = Vector3::new(
+            vibration_rng.normal(),
+            vibration_rng.normal(),
+            vibration_rng.normal(),
+        ) * vibration_sigma;
+        let tilt_sigma = sp.tilt_wander_deg.to_radians();
+        let tilt = Vector3::new(
+            tilt_rng.normal() * tilt_sigma,
+            tilt_rng.normal() * tilt_sigma,
+            0.0,
+        );
+        Self {
+            tilt,
+            tilt_sigma,
+            tilt_time_s: sp.tilt_wander_time_s,
+            tilt_rng,
+            heading,
+            heading_sigma,
+            heading_time_s: imp.heading_wander_time_s,
+            heading_rng,
+            vibration,
+            vibration_sigma,
+            vibration_time_s: imp.vibration_time_s,
+            vibration_rng,
+        }
+    }
+
+    /// Advances the processes by `dt` s: the exact discretisation of each
+    /// Gauss-Markov process. The heading wander and the vibration draw
+    /// only when they exist (sigma not zero); the tilt always draws.
+    fn advance(&mut self, dt: f64) {
+        let decay = (-dt / self.tilt_time_s).exp();
+        let q = self.tilt_sigma * (1.0 - decay * decay).sqrt();
+        self.tilt.x = self.tilt.x * decay + q * self.tilt_rng.normal();
+        self.tilt.y = self.tilt.y * decay + q * self.tilt_rng.normal();
+        if self.heading_sigma > 0.0 {
+            let decay = (-dt / self.heading_time_s).exp();
+            let q = self.heading_sigma * (1.0 - decay * decay).sqrt();
+            self.heading = self.heading * decay + q * self.heading_rng.normal();
+        }
+        if self.vibration_sigma > 0.0 {
+            let decay = (-dt / self.vibration_time_s).exp();
+            let q = self.vibration_sigma * (1.0 - decay * decay).sqrt();
+            let rng = &mut self.vibration_rng;
+            self.vibration =
+                self.vibration * decay + Vector3::new(rng.normal(), rng.normal(), rng.normal()) * q;
+        }
+    }
+}
+
+/// The AHRS's errors drawn once per run (the accelerometer's bias and its
+/// scale and axis errors) and the white noise it adds to every sample.
+struct AhrsSensor {
+    bias_b: Vector3<f64>,
+    accel_matrix: Option<Matrix3<f64>>,
+    accel_sigma: f64,
+    accel_rng: Rng,
+    attitude_rng: Rng,
+}
+
+impl AhrsSensor {
+    fn new(sp: &SensorSpec, imp: &Imperfections, seed: u64) -> Self {
+        let mut bias_rng = Rng::stream(seed, 7);
+        let mut scale_rng = Rng::stream(seed, 10);
+        let bias_b = Vector3::new(bias_rng.normal(), bias_rng.normal(), bias_rng.normal())
+            * (sp.accel_bias_mg * 1e-3 * G0);
+        Self {
+            bias_b,
+            accel_matrix: imp.accel_matrix(&mut scale_rng),
+            accel_sigma: sp.accel_noise_ug_per_rthz
+                * imp.accel_noise_factor
+                * 1e-6
+                * G0
+                * sp.ahrs_rate_hz.sqrt(),
+            accel_rng: Rng::stream(seed, 3),
+            attitude_rng: Rng::stream(seed, 4),
+        }
+    }
+}
+
 /// Truth at one instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Truth {
@@ -787,4 +944,42 @@ pub struct Simulation {
     /// AHRS's heading turned counter-clockwise about up).
     pub heading_errors: Vec<f64>,
     pub bias_b: Vector3<f64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{SCENARIO_NAMES, load, parse};
+    use std::path::Path;
+
+    fn p() -> &'static Path {
+        Path::new("test.toml")
+    }
+
+    /// The config checks `simulator.scenario` against a list of its own
+    /// (it does not name the simulator): the names must be these.
+    #[test]
+    fn the_config_knows_every_scenario_by_name() {
+        let names: Vec<&str> = SCENARIOS.iter().map(|(n, _)| *n).collect();
+        assert_eq!(names, SCENARIO_NAMES);
+        for name in SCENARIO_NAMES {
+            assert!(Scenario::by_name(name, 1).is_some(), "{name}");
+        }
+    }
+
+    #[test]
+    fn shipped_demo_config_matches_the_demo_scenario() {
+        // `run --config config/demo.toml` compares the fused output with
+        // the simulator's truth: the world it describes must be the
+        // scenario's.
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/demo.toml");
+        let demo = load(&path).unwrap();
+        let sim = demo.simulator.clone().unwrap();
+        let scenario = crate::sim::scenario::Scenario::by_name(&sim.scenario, sim.seed).unwrap();
+        let expected = parse(&scenario.config_toml(), p()).unwrap();
+        assert_eq!(demo.site, expected.site);
+        assert_eq!(demo.alignment.c_g_n, expected.alignment.c_g_n);
+        assert_eq!(demo.fusion, expected.fusion);
+        assert_eq!(demo.tracker.timeout_ms, expected.tracker.timeout_ms);
+    }
 }

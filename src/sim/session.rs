@@ -276,21 +276,61 @@ struct TrueRow {
     points_g: [Vector3<f64>; 3],
 }
 
+/// The random streams the measurement of the rows draws from, one per
+/// kind of error, so that each is independent of how many of the others
+/// a spec turns on.
+struct MeasurementRngs {
+    tracker: Rng,
+    ahrs: Rng,
+    fault: Rng,
+}
+
 /// Simulates a session.
 pub fn simulate_session(spec: &SessionSimSpec) -> SimulatedSession {
     let mut geo = Rng::stream(spec.seed, 0x5E55_0001);
-    let mut tracker_rng = Rng::stream(spec.seed, 0x5E55_0002);
-    let mut ahrs_rng = Rng::stream(spec.seed, 0x5E55_0003);
-    let mut fault_rng = Rng::stream(spec.seed, 0x5E55_0004);
-    let up = Vector3::z();
+    let mut rngs = MeasurementRngs {
+        tracker: Rng::stream(spec.seed, 0x5E55_0002),
+        ahrs: Rng::stream(spec.seed, 0x5E55_0003),
+        fault: Rng::stream(spec.seed, 0x5E55_0004),
+    };
 
+    // The geometry draws from `geo` in this order (the body, the stations,
+    // the turntable, its placements, the poses): a seed's session stays
+    // what it was.
     let c_t_b = spec.c_t_b.unwrap_or_else(|| random_rotation(&mut geo));
-    let c_g_n_tt = spec
-        .c_g_n_turntable
-        .unwrap_or_else(|| random_rotation(&mut geo));
-    let c_g_n_poses = spec
-        .c_g_n_poses
-        .unwrap_or_else(|| random_rotation(&mut geo));
+    let (stations, pose_station) = session_stations(spec, &mut geo);
+
+    // Target points in b: the board sits at a lever arm from the body origin.
+    let lever_b = Vector3::new(0.06, -0.04, 0.09);
+    let target_b = spec.target.points.map(|p| lever_b + c_t_b * p);
+
+    let turntable = turntable_rows(spec, &mut geo, &target_b);
+    let mut rows = turntable.rows;
+    rows.extend(pose_rows(spec, &mut geo, &target_b, pose_station));
+
+    let out: Vec<SimRow> = rows
+        .iter()
+        .map(|row| measure_row(spec, row, &stations, &c_t_b, &mut rngs))
+        .collect();
+    SimulatedSession {
+        seed: spec.seed,
+        target: spec.target,
+        rows: out,
+        truth: SessionTruth {
+            c_t_b,
+            stations,
+            placements: turntable.placements,
+            turntable_tilt: turntable.tilt,
+        },
+    }
+}
+
+/// The stations (name and truth `C_g^n`): the turntable's, and the poses'
+/// when it is another one with poses to measure; and the index of the
+/// poses' station.
+fn session_stations(spec: &SessionSimSpec, geo: &mut Rng) -> (Vec<(String, Matrix3<f64>)>, usize) {
+    let c_g_n_tt = spec.c_g_n_turntable.unwrap_or_else(|| random_rotation(geo));
+    let c_g_n_poses = spec.c_g_n_poses.unwrap_or_else(|| random_rotation(geo));
     let mut stations = vec![(spec.turntable_station.clone(), c_g_n_tt)];
     if spec.pose_station != spec.turntable_station && spec.poses > 0 {
         stations.push((spec.pose_station.clone(), c_g_n_poses));
@@ -299,50 +339,39 @@ pub fn simulate_session(spec: &SessionSimSpec) -> SimulatedSession {
         .iter()
         .position(|(n, _)| *n == spec.pose_station)
         .unwrap_or(0);
+    (stations, pose_station)
+}
 
-    // Target points in b: the board sits at a lever arm from the body origin.
-    let lever_b = Vector3::new(0.06, -0.04, 0.09);
-    let target_b = spec.target.points.map(|p| lever_b + c_t_b * p);
+/// The turntable phases' rows and what the placements really were.
+struct TurntableRows {
+    rows: Vec<TrueRow>,
+    placements: Vec<PlacementTruth>,
+    /// Tilt of the turntable axis from the vertical, rad.
+    tilt: f64,
+}
 
+/// The turntable ~4 m from its station's tracker, and on it the assembly
+/// in each placement (z_b, x_b, y_b vertical) at each stop.
+fn turntable_rows(
+    spec: &SessionSimSpec,
+    geo: &mut Rng,
+    target_b: &[Vector3<f64>; 3],
+) -> TurntableRows {
+    let up = Vector3::z();
     // The turntable, relative to its station's tracker, in g.
     let azimuth = geo.range(0.0, std::f64::consts::TAU);
     let table_centre = Vector3::new(4.0 * azimuth.sin(), 4.0 * azimuth.cos(), -0.6);
     let tilt = (spec.turntable_tilt_arcsec / 3600.0).to_radians();
-    let table_axis = so3::exp(&(random_perpendicular(&mut geo, &up) * tilt)) * up;
+    let table_axis = so3::exp(&(random_perpendicular(geo, &up) * tilt)) * up;
 
     let mut rows: Vec<TrueRow> = Vec::new();
     let mut placements = Vec::new();
     for phase in [Phase::TurntableZ, Phase::TurntableX, Phase::TurntableY] {
-        let axis = phase.body_axis().expect("turntable phase");
-        let mut a_b = Vector3::zeros();
-        a_b[axis] = 1.0;
-        let axis_up = geo.uniform() < 0.5;
-        let vertical = if axis_up { table_axis } else { -table_axis };
-        // Roughly levelled: off the table axis by up to placement_tilt_deg,
-        // uniformly over that disc of directions.
-        let off = spec.placement_tilt_deg.to_radians() * geo.uniform().sqrt();
-        let dir = so3::exp(&(random_perpendicular(&mut geo, &vertical) * off)) * vertical;
-        let spin = geo.range(0.0, std::f64::consts::TAU);
-        let c0 = so3::exp(&(dir * spin)) * align(&a_b, &dir);
-        let turning: i8 = match spec.turning {
-            Turning::Counterclockwise => 1,
-            Turning::Clockwise => -1,
-            Turning::Random => {
-                if geo.uniform() < 0.5 {
-                    1
-                } else {
-                    -1
-                }
-            }
-        };
-        placements.push(PlacementTruth {
-            phase,
-            axis_up,
-            turning,
-            misalignment: (c0 * a_b).dot(&table_axis).abs().min(1.0).acos(),
-        });
+        let (c0, placement) = place_on_turntable(spec, geo, phase, &table_axis);
+        let turning = placement.turning;
+        placements.push(placement);
         // Body origin on the table: 0.2 m off the axis, 0.15 m above it.
-        let radial = random_perpendicular(&mut geo, &table_axis);
+        let radial = random_perpendicular(geo, &table_axis);
         let origin0 = table_centre + table_axis * 0.15 + radial * 0.2;
         for k in 0..spec.stops {
             let q = so3::exp(
@@ -359,6 +388,60 @@ pub fn simulate_session(spec: &SessionSimSpec) -> SimulatedSession {
             });
         }
     }
+    TurntableRows {
+        rows,
+        placements,
+        tilt,
+    }
+}
+
+/// One placement of a turntable phase: the body's attitude at the first
+/// stop (`C_b^g`) and the placement's truth.
+fn place_on_turntable(
+    spec: &SessionSimSpec,
+    geo: &mut Rng,
+    phase: Phase,
+    table_axis: &Vector3<f64>,
+) -> (Matrix3<f64>, PlacementTruth) {
+    let axis = phase.body_axis().expect("turntable phase");
+    let mut a_b = Vector3::zeros();
+    a_b[axis] = 1.0;
+    let axis_up = geo.uniform() < 0.5;
+    let vertical = if axis_up { *table_axis } else { -table_axis };
+    // Roughly levelled: off the table axis by up to placement_tilt_deg,
+    // uniformly over that disc of directions.
+    let off = spec.placement_tilt_deg.to_radians() * geo.uniform().sqrt();
+    let dir = so3::exp(&(random_perpendicular(geo, &vertical) * off)) * vertical;
+    let spin = geo.range(0.0, std::f64::consts::TAU);
+    let c0 = so3::exp(&(dir * spin)) * align(&a_b, &dir);
+    let turning: i8 = match spec.turning {
+        Turning::Counterclockwise => 1,
+        Turning::Clockwise => -1,
+        Turning::Random => {
+            if geo.uniform() < 0.5 {
+                1
+            } else {
+                -1
+            }
+        }
+    };
+    let placement = PlacementTruth {
+        phase,
+        axis_up,
+        turning,
+        misalignment: (c0 * a_b).dot(table_axis).abs().min(1.0).acos(),
+    };
+    (c0, placement)
+}
+
+/// The free poses, measured from the poses' station.
+fn pose_rows(
+    spec: &SessionSimSpec,
+    geo: &mut Rng,
+    target_b: &[Vector3<f64>; 3],
+    pose_station: usize,
+) -> Vec<TrueRow> {
+    let mut rows = Vec::with_capacity(spec.poses);
     for k in 0..spec.poses {
         let heading = geo.range(0.0, 360.0);
         let pitch = geo.range(-spec.pose_tilt_deg, spec.pose_tilt_deg);
@@ -375,80 +458,73 @@ pub fn simulate_session(spec: &SessionSimSpec) -> SimulatedSession {
             points_g: target_b.map(|p| origin + c_b_g * p),
         });
     }
+    rows
+}
 
+/// One row as measured: the points in n with the tracker's noise, the
+/// AHRS's attitude with its noise, the spec's faults of that row, rounded
+/// to what the CSV carries.
+fn measure_row(
+    spec: &SessionSimSpec,
+    row: &TrueRow,
+    stations: &[(String, Matrix3<f64>)],
+    c_t_b: &Matrix3<f64>,
+    rngs: &mut MeasurementRngs,
+) -> SimRow {
     let t_rad = spec.ahrs_tilt_noise_deg.to_radians();
     let h_rad = spec.ahrs_heading_noise_deg.to_radians();
-    let out: Vec<SimRow> = rows
-        .iter()
-        .map(|row| {
-            let c_g_n = stations[row.station].1;
-            let mut points_n = row.points_g.map(|p| c_g_n * p);
-            for p in &mut points_n {
-                let sigma = (spec.tracker_noise_um + spec.tracker_noise_um_per_m * p.norm()) * 1e-6;
-                *p += Vector3::new(
-                    tracker_rng.normal(),
-                    tracker_rng.normal(),
-                    tracker_rng.normal(),
-                ) * sigma;
+    let c_g_n = stations[row.station].1;
+    let mut points_n = row.points_g.map(|p| c_g_n * p);
+    for p in &mut points_n {
+        let sigma = (spec.tracker_noise_um + spec.tracker_noise_um_per_m * p.norm()) * 1e-6;
+        *p += Vector3::new(
+            rngs.tracker.normal(),
+            rngs.tracker.normal(),
+            rngs.tracker.normal(),
+        ) * sigma;
+    }
+    let noise = Vector3::new(
+        rngs.ahrs.normal() * t_rad,
+        rngs.ahrs.normal() * t_rad,
+        rngs.ahrs.normal() * h_rad,
+    );
+    let mut c_meas = so3::exp(&noise) * row.c_b_g;
+    for f in &spec.faults {
+        match *f {
+            Fault::BumpedTarget {
+                station,
+                phase,
+                step,
+                angle_deg,
+            } if (station, phase, step) == (row.station, row.phase, row.step) => {
+                let axis =
+                    random_perpendicular(&mut rngs.fault, &Vector3::new(0.3, 0.5, 0.8).normalize());
+                c_meas = so3::exp(&(axis * angle_deg.to_radians())) * c_meas;
             }
-            let noise = Vector3::new(
-                ahrs_rng.normal() * t_rad,
-                ahrs_rng.normal() * t_rad,
-                ahrs_rng.normal() * h_rad,
-            );
-            let mut c_meas = so3::exp(&noise) * row.c_b_g;
-            for f in &spec.faults {
-                match *f {
-                    Fault::BumpedTarget {
-                        station,
-                        phase,
-                        step,
-                        angle_deg,
-                    } if (station, phase, step) == (row.station, row.phase, row.step) => {
-                        let axis = random_perpendicular(
-                            &mut fault_rng,
-                            &Vector3::new(0.3, 0.5, 0.8).normalize(),
-                        );
-                        c_meas = so3::exp(&(axis * angle_deg.to_radians())) * c_meas;
-                    }
-                    Fault::MisMeasuredPoint {
-                        station,
-                        phase,
-                        step,
-                        point,
-                        offset_mm,
-                    } if (station, phase, step) == (row.station, row.phase, row.step) => {
-                        points_n[point] +=
-                            c_g_n * row.c_b_g * c_t_b * Vector3::from(offset_mm) * 1e-3;
-                    }
-                    _ => {}
-                }
+            Fault::MisMeasuredPoint {
+                station,
+                phase,
+                step,
+                point,
+                offset_mm,
+            } if (station, phase, step) == (row.station, row.phase, row.step) => {
+                points_n[point] += c_g_n * row.c_b_g * c_t_b * Vector3::from(offset_mm) * 1e-3;
             }
-            let e = euler_of(&c_meas);
-            SimRow {
-                station: stations[row.station].0.clone(),
-                phase: row.phase,
-                step: row.step,
-                euler_deg: [
-                    // Rounding may carry 359.99... up to 360.
-                    rounded(heading_deg_0_360(e.heading), ANGLE_DECIMALS) % 360.0,
-                    rounded(e.pitch.to_degrees(), ANGLE_DECIMALS),
-                    rounded(e.roll.to_degrees(), ANGLE_DECIMALS),
-                ],
-                points_mm: points_n.map(|p| [p.x, p.y, p.z].map(|v| rounded(v * 1e3, MM_DECIMALS))),
-            }
-        })
-        .collect();
-    SimulatedSession {
-        seed: spec.seed,
-        target: spec.target,
-        rows: out,
-        truth: SessionTruth {
-            c_t_b,
-            stations,
-            placements,
-            turntable_tilt: tilt,
-        },
+            _ => {}
+        }
+    }
+    let e = euler_of(&c_meas);
+    SimRow {
+        station: stations[row.station].0.clone(),
+        phase: row.phase,
+        step: row.step,
+        euler_deg: [
+            // Rounding may carry 359.99... up to 360.
+            rounded(heading_deg_0_360(e.heading), ANGLE_DECIMALS) % 360.0,
+            rounded(e.pitch.to_degrees(), ANGLE_DECIMALS),
+            rounded(e.roll.to_degrees(), ANGLE_DECIMALS),
+        ],
+        points_mm: points_n.map(|p| [p.x, p.y, p.z].map(|v| rounded(v * 1e3, MM_DECIMALS))),
     }
 }
 

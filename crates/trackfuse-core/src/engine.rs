@@ -11,7 +11,7 @@
 
 use super::earth::Earth;
 use super::filter::{
-    B, ErrorStateFilter, FixModel, HEADING, N, NoiseModel, PSI, TAU, TimeOffsetModel, V,
+    B, ErrorStateFilter, FixModel, HEADING, N, NoiseModel, PSI, TAU, TimeOffsetModel, V, Weighed,
 };
 use super::fused::{FusedState, Mode};
 use super::mechanization::{ForcePolynomial, NavState, advance};
@@ -436,6 +436,160 @@ impl Solution {
     fn is_healthy(&self) -> bool {
         self.filter.is_healthy() && self.nav_is_sane()
     }
+
+    /// The fix `z` at `t` (variance `r` per axis of n) as this solution
+    /// predicts it, and its innovation for the gate (`None`: the filter
+    /// cannot weigh it).
+    fn predict_fix(
+        &self,
+        cfg: &EngineConfig,
+        lever_rate_g: &Vector3<f64>,
+        t: Timestamp,
+        z: Vector3<f64>,
+        r: Vector3<f64>,
+        iv: &Interval,
+    ) -> (FixPrediction, Option<Weighed>) {
+        let c_g_n = cfg.c_g_n;
+        let lever_meas = iv.lever_at(t);
+        let lever_rate_n = c_g_n * lever_rate_g;
+        let lever_g = self.filter.correct_vector(&lever_meas);
+        let lever_cols = ErrorStateFilter::lever_columns(&c_g_n, &lever_g);
+        // The reflector's velocity and acceleration at the fix: the fix
+        // saw the reflector `tau` before its time stamp.
+        let tau_in = t.secs_since(iv.t_k);
+        let v_r = c_g_n * self.nav.v_g + lever_rate_n;
+        let a_r = c_g_n * (iv.force.at(tau_in) + cfg.earth.kinematic_acceleration(&self.nav.v_g));
+        let tau = self.filter.tau;
+        let predicted = self.nav.p_n + c_g_n * lever_g + reflector_shift(v_r, a_r, tau);
+        let speed = self.nav.v_g.norm();
+        let model = FixModel {
+            lever_cols,
+            h_v: -tau,
+            h_tau: -v_r + a_r * tau,
+            hold_heading: speed < STANDING_SPEED_MPS && v_r.norm() < STANDING_SPEED_MPS,
+        };
+        let residual = z - predicted;
+        let inn = self.filter.innovation(residual, &r, &model);
+        let fix = FixPrediction {
+            t,
+            z,
+            r,
+            c_g_n,
+            lever_meas,
+            lever_g,
+            lever_cols,
+            lever_rate_n,
+            tau_in,
+            v_r,
+            a_r,
+            speed,
+            residual,
+        };
+        (fix, inn)
+    }
+
+    /// Updates the solution with a fix the gate accepted; returns whether
+    /// the bias and attitude-error estimates moved the force enough to
+    /// rebuild the interval for. With `estimate_accel_noise`, the noise
+    /// estimator's virtual occlusions end at the fix first.
+    fn update_with_fix(
+        &mut self,
+        fix: &FixPrediction,
+        weighed: &Weighed,
+        iv: &Interval,
+        estimate_accel_noise: bool,
+        noise_estimator: &mut NoiseEstimator,
+    ) -> bool {
+        let c_g_n = fix.c_g_n;
+        if estimate_accel_noise {
+            // Virtual occlusions whose horizon has come end at this
+            // fix, measured against the prediction before its update.
+            let claimed = fix.r + fix.v_r.component_mul(&fix.v_r) * self.filter.cov[(TAU, TAU)];
+            let moving = fix.speed >= MOVING_SPEED_MPS;
+            if noise_estimator.on_fix(fix.t, &fix.residual, &claimed, moving) > 0 {
+                self.filter.accel_density = noise_estimator.density();
+            }
+        }
+        let dx = self.filter.update(weighed);
+        let (dp, dv) = (
+            dx.fixed_rows::<3>(0).into_owned(),
+            dx.fixed_rows::<3>(V).into_owned(),
+        );
+        self.nav.p_n += dp;
+        self.nav.v_g += c_g_n.transpose() * dv;
+        noise_estimator.on_correction(&dp, &dv);
+        noise_estimator.refresh(
+            &c_g_n,
+            &iv.c_b_g_next,
+            &iv.f_b_next,
+            &self.filter.bias,
+            &self.filter.psi(),
+        );
+        // The force over the rest of the interval (at most one AHRS
+        // period) changes by the bias change plus the attitude-error
+        // change times the force; below 10 ug that moves the position
+        // by less than 2e-9 m, not worth rebuilding the interval for.
+        let moved = dx.fixed_rows::<3>(B).norm()
+            + dx.fixed_rows::<3>(PSI).norm() * fix.a_r.norm().max(STANDARD_GRAVITY_MPS2);
+        moved > FORCE_REBUILD_MPS2
+    }
+
+    /// Gives the time-offset estimator the accepted fix with the inertial
+    /// solution at its time (for its second differences; `lever_rate_g` is
+    /// the lever arm's lagged rate in g). On a new offset, moves the
+    /// solution with the fix it follows and returns true.
+    fn follow_time_offset(
+        &mut self,
+        fix: &FixPrediction,
+        lever_rate_g: &Vector3<f64>,
+        time_offset: &mut TimeOffsetEstimator,
+    ) -> bool {
+        let c_g_n = fix.c_g_n;
+        let sample = FixSample {
+            t: fix.t,
+            z: fix.z,
+            p_inertial: self.inertial.p_n + c_g_n * fix.lever_meas,
+            v_inertial: c_g_n * (self.inertial.v_g + lever_rate_g),
+            fix_var: fix.r.x,
+            accel_density: self.filter.accel_density,
+        };
+        let Some((tau, sigma)) = time_offset.on_fix(&sample) else {
+            return false;
+        };
+        // A new offset moves the fix the filter follows by the reflector's
+        // velocity times the change: move the solution with it, so that
+        // the prediction of the next fix is where it was (and the velocity
+        // by the acceleration times it).
+        let old = self.filter.tau;
+        let delta = tau - old;
+        self.nav.p_n += fix.v_r * delta - fix.a_r * (0.5 * (tau * tau - old * old));
+        self.nav.v_g += c_g_n.transpose() * (fix.a_r * delta);
+        self.filter.set_time_offset(tau, sigma);
+        true
+    }
+
+    /// Re-initialises the position from the fix, moved to its time stamp's
+    /// instant by the time offset, and with a `run` of agreeing fixes
+    /// (their residuals' slope and its variance) the velocity too. The
+    /// sensor-error estimates are kept.
+    fn reinitialise_from_fix(
+        &mut self,
+        fix: &FixPrediction,
+        run: Option<(Vector3<f64>, Vector3<f64>)>,
+    ) {
+        let c_g_n = fix.c_g_n;
+        let z_at_t = fix.z - reflector_shift(fix.v_r, fix.a_r, self.filter.tau);
+        match run {
+            Some((slope, slope_var)) => {
+                // The residuals' slope is the velocity error.
+                self.filter.reset_position_velocity(fix.r, slope_var);
+                self.nav.v_g += c_g_n.transpose() * slope;
+            }
+            None => self.filter.reset_position(fix.r),
+        }
+        self.nav.p_n = z_at_t - c_g_n * fix.lever_g;
+        self.inertial = self.nav;
+    }
 }
 
 /// The geometry of one AHRS interval `[t_k, t_k + h]`.
@@ -465,6 +619,42 @@ impl Interval {
         let w = (t.secs_since(self.t_k) / self.h).clamp(0.0, 1.0);
         self.lever_k + (self.lever_next - self.lever_k) * w
     }
+}
+
+/// A fix and the solution's prediction of it: what the gate weighed, and
+/// what the update or the re-initialisation after it starts from.
+struct FixPrediction {
+    t: Timestamp,
+    z: Vector3<f64>,
+    /// The fix's variance per axis of n, m^2.
+    r: Vector3<f64>,
+    /// `C_g^n` of the configuration.
+    c_g_n: Matrix3<f64>,
+    /// The lever arm in g by the measured attitude at `t`, and with the
+    /// attitude-error estimate's correction before the fix.
+    lever_meas: Vector3<f64>,
+    lever_g: Vector3<f64>,
+    /// The fix's columns for the attitude error
+    /// ([`ErrorStateFilter::lever_columns`] of `lever_g`).
+    lever_cols: Matrix3<f64>,
+    /// The lever arm's rate in n, m/s.
+    lever_rate_n: Vector3<f64>,
+    /// The fix's time into the interval, s.
+    tau_in: f64,
+    /// The reflector's velocity and acceleration in n at the fix, before
+    /// the update.
+    v_r: Vector3<f64>,
+    a_r: Vector3<f64>,
+    /// The accelerometer centre's speed before the fix, m/s.
+    speed: f64,
+    /// The fix less its prediction, m.
+    residual: Vector3<f64>,
+}
+
+/// The reflector's displacement back to `tau` before a fix's time stamp,
+/// from its velocity and acceleration at the stamp: the fix saw it there.
+fn reflector_shift(v_r: Vector3<f64>, a_r: Vector3<f64>, tau: f64) -> Vector3<f64> {
+    -v_r * tau + a_r * (0.5 * tau * tau)
 }
 
 #[derive(Debug, Clone)]
@@ -1047,37 +1237,16 @@ impl Engine {
     /// estimates moved enough to matter over the rest of the interval, or
     /// the solution was re-initialised.
     fn apply_fix(&mut self, t: Timestamp, z: Vector3<f64>, iv: &Interval) -> bool {
-        let lever_meas = iv.lever_at(t);
         let r = self.fix_variance(&z);
-        let c_g_n = self.cfg.c_g_n;
         let gate2 = self.cfg.gate * self.cfg.gate;
         let occluded = match self.last_fix {
             Some(f) => self.lost_since_fix || t.nanos() - f.t.nanos() > self.cfg.tracker_timeout_ns,
             None => true,
         };
-        let lever_rate_n = c_g_n * self.lever_rate_g;
-        let earth = self.cfg.earth;
         let Some(s) = self.solution.as_mut() else {
             return false;
         };
-        let lever_g = s.filter.correct_vector(&lever_meas);
-        let cols = ErrorStateFilter::lever_columns(&c_g_n, &lever_g);
-        // The reflector's velocity and acceleration at the fix: the fix
-        // saw the reflector `tau` before its time stamp.
-        let tau_in = t.secs_since(iv.t_k);
-        let v_r = c_g_n * s.nav.v_g + lever_rate_n;
-        let a_r = c_g_n * (iv.force.at(tau_in) + earth.kinematic_acceleration(&s.nav.v_g));
-        let shift = |tau: f64| -v_r * tau + a_r * (0.5 * tau * tau);
-        let tau = s.filter.tau;
-        let predicted = s.nav.p_n + c_g_n * lever_g + shift(tau);
-        let model = FixModel {
-            lever_cols: cols,
-            h_v: -tau,
-            h_tau: -v_r + a_r * tau,
-            hold_heading: s.nav.v_g.norm() < STANDING_SPEED_MPS && v_r.norm() < STANDING_SPEED_MPS,
-        };
-        let residual = z - predicted;
-        let inn = s.filter.innovation(residual, &r, &model);
+        let (fix, inn) = s.predict_fix(&self.cfg, &self.lever_rate_g, t, z, r, iv);
         let reinit = self.needs_reinit || inn.is_none();
         let accepted = !reinit && inn.is_some_and(|w| w.innovation.d2 <= gate2);
         let mut run = None;
@@ -1090,7 +1259,7 @@ impl Engine {
             self.reject_streak = Some((start, count));
             self.candidates.push(Candidate {
                 t,
-                residual,
+                residual: fix.residual,
                 var: r,
             });
             run = self.candidates.agreeing(gate2);
@@ -1100,86 +1269,33 @@ impl Engine {
                 return false;
             }
         }
-        let speed = s.nav.v_g.norm();
-        let mut rebuild = true;
-        if accepted {
+        let rebuild = if accepted {
             let weighed = inn.expect("accepted implies an innovation");
             self.stats.innovations.record(weighed.innovation.d2);
-            if self.cfg.estimate_accel_noise {
-                // Virtual occlusions whose horizon has come end at this
-                // fix, measured against the prediction before its update.
-                let claimed = r + v_r.component_mul(&v_r) * s.filter.cov[(TAU, TAU)];
-                let moving = speed >= MOVING_SPEED_MPS;
-                if self.noise_estimator.on_fix(t, &residual, &claimed, moving) > 0 {
-                    s.filter.accel_density = self.noise_estimator.density();
-                }
-            }
-            let dx = s.filter.update(&weighed);
-            let (dp, dv) = (
-                dx.fixed_rows::<3>(0).into_owned(),
-                dx.fixed_rows::<3>(V).into_owned(),
+            let force_moved = s.update_with_fix(
+                &fix,
+                &weighed,
+                iv,
+                self.cfg.estimate_accel_noise,
+                &mut self.noise_estimator,
             );
-            s.nav.p_n += dp;
-            s.nav.v_g += c_g_n.transpose() * dv;
-            self.noise_estimator.on_correction(&dp, &dv);
-            self.noise_estimator.refresh(
-                &c_g_n,
-                &iv.c_b_g_next,
-                &iv.f_b_next,
-                &s.filter.bias,
-                &s.filter.psi(),
-            );
-            // The force over the rest of the interval (at most one AHRS
-            // period) changes by the bias change plus the attitude-error
-            // change times the force; below 10 ug that moves the position
-            // by less than 2e-9 m, not worth rebuilding the interval for.
-            let moved = dx.fixed_rows::<3>(B).norm()
-                + dx.fixed_rows::<3>(PSI).norm() * a_r.norm().max(STANDARD_GRAVITY_MPS2);
-            rebuild = moved > FORCE_REBUILD_MPS2;
-            // The fix, with the inertial solution at its time, for the time
-            // offset's second differences.
-            let sample = FixSample {
-                t,
-                z,
-                p_inertial: s.inertial.p_n + c_g_n * lever_meas,
-                v_inertial: c_g_n * (s.inertial.v_g + self.lever_rate_lag_g[1]),
-                fix_var: r.x,
-                accel_density: s.filter.accel_density,
-            };
-            if let Some((tau, sigma)) = self.time_offset.on_fix(&sample) {
-                // A new offset moves the fix the filter follows by the
-                // reflector's velocity times the change: move the solution
-                // with it, so that the prediction of the next fix is where
-                // it was (and the velocity by the acceleration times it).
-                let old = s.filter.tau;
-                let delta = tau - old;
-                s.nav.p_n += v_r * delta - a_r * (0.5 * (tau * tau - old * old));
-                s.nav.v_g += c_g_n.transpose() * (a_r * delta);
-                s.filter.set_time_offset(tau, sigma);
-                rebuild = true;
-            }
+            let offset_moved =
+                s.follow_time_offset(&fix, &self.lever_rate_lag_g[1], &mut self.time_offset);
+            force_moved || offset_moved
         } else {
-            // Re-initialise from the fix (moved to its time stamp's instant
-            // by the time offset): after an invalid period, after
+            // Re-initialise from the fix: after an invalid period, after
             // rejections that lasted too long to be outliers, or after a
             // run of fixes that agree with each other and not with the
             // prediction. The sensor-error estimates are kept.
             self.stats.resets += 1;
-            let z_at_t = z - shift(s.filter.tau);
-            match run {
-                Some((slope, slope_var)) => {
-                    // The residuals' slope is the velocity error.
-                    self.stats.run_resets += 1;
-                    s.filter.reset_position_velocity(r, slope_var);
-                    s.nav.v_g += c_g_n.transpose() * slope;
-                }
-                None => s.filter.reset_position(r),
+            if run.is_some() {
+                self.stats.run_resets += 1;
             }
-            s.nav.p_n = z_at_t - c_g_n * lever_g;
-            s.inertial = s.nav;
+            s.reinitialise_from_fix(&fix, run);
             self.noise_estimator.drop_probes();
             self.time_offset.drop_nodes();
-        }
+            true
+        };
         self.candidates.clear();
         if !s.is_healthy() {
             // Never let a numerical accident poison the output: forget the
@@ -1189,30 +1305,34 @@ impl Engine {
             self.stats.resets += 1;
             return true;
         }
+        let c_g_n = fix.c_g_n;
         // The attitude-error estimate moved: the lever arm in g moves with
         // it; so does the time offset that carries the fix to its stamp.
-        let lever_g = s.filter.correct_vector(&lever_meas);
+        let lever_g = s.filter.correct_vector(&fix.lever_meas);
         let post = s.nav.p_n + c_g_n * lever_g;
-        let post_var = s.filter.reflector_var(&cols);
-        let v_r = c_g_n * s.nav.v_g + lever_rate_n;
+        let post_var = s.filter.reflector_var(&fix.lever_cols);
+        let v_r = c_g_n * s.nav.v_g + fix.lever_rate_n;
         let tau = s.filter.tau;
-        let z_at_t = z + v_r * tau - a_r * (0.5 * tau * tau);
+        let z_at_t = z + v_r * tau - fix.a_r * (0.5 * tau * tau);
         let fix_var = r + v_r.component_mul(&v_r) * s.filter.cov[(TAU, TAU)];
-        if accepted && self.cfg.estimate_accel_noise && self.noise_estimator.wants_start(t, speed) {
+        if accepted
+            && self.cfg.estimate_accel_noise
+            && self.noise_estimator.wants_start(t, fix.speed)
+        {
             let start = probe_start(
                 t,
                 &s.filter,
-                &cols,
+                &fix.lever_cols,
                 &iv.c_b_n_next,
                 &c_g_n,
-                &iv.force.at(tau_in),
+                &iv.force.at(fix.tau_in),
             );
             self.noise_estimator.start(start);
         }
         self.stats.fixes_accepted += 1;
         if occluded || !accepted {
             self.stats.reacquisitions += 1;
-            let jump = residual.norm();
+            let jump = fix.residual.norm();
             self.jump = Some(self.jump.map_or(jump, |j: f64| j.max(jump)));
         }
         self.last_fix = Some(LastFix {

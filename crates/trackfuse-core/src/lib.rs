@@ -1,5 +1,18 @@
-//! Pure maths and estimation: no I/O, no async, no clocks.
+//! trackfuse-core: the pure maths and estimation of trackfuse. No I/O, no
+//! async, no clocks, no allocation per sample; nalgebra only.
+//!
+//! The fusion: [`samples`] in (an AHRS sample, a tracker report), [`engine`]
+//! (modes, gating, resets around the error-state [`filter`], with
+//! [`mechanization`] on the [`earth`] model), [`fused`] states out;
+//! [`rewind`] applies late fixes, [`time_offset`] and [`noise_estimate`]
+//! find what the installation does not state, [`ahrs_silent`] decides what
+//! goes out while the AHRS is silent. Around it: [`conventions`] (frames,
+//! eq. 7, rotations), [`mounting`], [`time`] (integer nanoseconds),
+//! [`clock`] (device time onto host time), [`calibration`] (C_t^b and
+//! C_g^n from turntable sessions) and [`rng`] (the simulators' and tests'
+//! deterministic random streams). `docs/architecture.md` has the layers.
 
+pub mod ahrs_silent;
 pub mod calibration;
 pub mod clock;
 pub mod conventions;

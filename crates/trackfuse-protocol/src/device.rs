@@ -155,7 +155,7 @@ impl AhrsDecoder {
                 unusable: 0,
             }),
             AhrsProtocol::VectorNav => AhrsDecoder::VectorNav(VectorNavDecoder::new(c_s_b)),
-            _ => AhrsDecoder::Text(AhrsTextDecoder::new(c_s_b)),
+            AhrsProtocol::Text => AhrsDecoder::Text(AhrsTextDecoder::new(c_s_b)),
         }
     }
 
@@ -167,11 +167,6 @@ impl AhrsDecoder {
             AhrsDecoder::VectorNav(_) => AhrsProtocol::VectorNav.as_str(),
             AhrsDecoder::Xsens(_) => AhrsProtocol::XsensMtData2.as_str(),
         }
-    }
-
-    /// Whether this build decodes `protocol`.
-    pub fn supports(protocol: AhrsProtocol) -> bool {
-        AhrsProtocol::ALL.contains(&protocol)
     }
 
     /// Feeds bytes cut anywhere; `f` gets every sample completed by them.

@@ -1,0 +1,262 @@
+//! The alignment file (`docs/calibration.md`): `ALIGN.toml`, which
+//! `trackfuse calibrate` writes and the config's `alignment.file` names.
+
+use std::path::Path;
+
+use nalgebra::Matrix3;
+use serde::{Deserialize, Serialize};
+use toml::Spanned;
+
+use super::diagnostics::{Checker, file_error, toml_error};
+use super::rotation::rows_to_matrix;
+use crate::error::InputError;
+
+/// How `calibrate` estimated the alignment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AlignmentMethod {
+    /// All stations and C_t^b by one least-squares fit.
+    Joint,
+    /// The paper's step-by-step procedure.
+    Paper,
+}
+
+impl AlignmentMethod {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AlignmentMethod::Joint => "joint",
+            AlignmentMethod::Paper => "paper",
+        }
+    }
+}
+
+/// `ALIGN.toml`, the output of `trackfuse calibrate` and an input of the
+/// config's `alignment.file`. Matrices are rows (`m[i][j]` = row i, column
+/// j); `toml::to_string` writes every f64 with full (round-trip) precision.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlignmentFile {
+    pub method: AlignmentMethod,
+    pub body: AlignmentBody,
+    pub stations: Vec<AlignmentStation>,
+}
+
+/// `[body]`: the target-board-to-body rotation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlignmentBody {
+    /// `C_t^b` by rows, a proper rotation.
+    pub c_t_b: [[f64; 3]; 3],
+    /// Orthogonality residual of the raw estimate, before projection.
+    pub orthogonality_residual: f64,
+}
+
+/// One `[[stations]]` entry: one placement of the tracker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlignmentStation {
+    pub name: String,
+    /// `C_g^n` by rows, a proper rotation.
+    pub c_g_n: [[f64; 3]; 3],
+    /// Table 2 angles of `c_g_n` (docs/paper-notes.md), degrees.
+    pub euler_deg: AnglesDeg,
+    /// 1-sigma uncertainty of those angles, degrees.
+    pub sigma_deg: AnglesDeg,
+    /// Pose rows used (0: C_g^n from the turntable rows).
+    pub poses: u32,
+}
+
+/// Yaw, pitch and roll in degrees (written as an inline table).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnglesDeg {
+    pub yaw: f64,
+    pub pitch: f64,
+    pub roll: f64,
+}
+
+impl AlignmentStation {
+    pub fn c_g_n_matrix(&self) -> Matrix3<f64> {
+        rows_to_matrix(&self.c_g_n)
+    }
+}
+
+impl AlignmentBody {
+    pub fn c_t_b_matrix(&self) -> Matrix3<f64> {
+        rows_to_matrix(&self.c_t_b)
+    }
+}
+
+/// The serde mirror of the alignment file: what the user wrote, with the
+/// spans of what is checked. (The names are serde's in its messages:
+/// "expected struct Station".)
+mod raw {
+    use super::{AlignmentMethod, AnglesDeg};
+    use serde::Deserialize;
+    use toml::Spanned;
+
+    /// The alignment file, as written.
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct AlignmentFile {
+        pub method: AlignmentMethod,
+        pub body: Body,
+        pub stations: Vec<Station>,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Body {
+        pub c_t_b: Spanned<Vec<Vec<f64>>>,
+        pub orthogonality_residual: Spanned<f64>,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Station {
+        pub name: Spanned<String>,
+        pub c_g_n: Spanned<Vec<Vec<f64>>>,
+        pub euler_deg: AnglesDeg,
+        pub sigma_deg: AnglesDeg,
+        pub poses: u32,
+    }
+}
+
+impl AlignmentFile {
+    /// Reads and checks an alignment file: valid TOML of this layout, every
+    /// matrix a proper rotation within [`ROTATION_TOLERANCE`](super::ROTATION_TOLERANCE), station names
+    /// unique and not empty. Errors name the file and line.
+    pub fn load(path: &Path) -> Result<AlignmentFile, Vec<InputError>> {
+        let text = crate::files::read_text_bounded(path, crate::files::MAX_CONFIG_BYTES)
+            .map_err(|e| vec![file_error(path, format!("alignment file: {e}"))])?;
+        Self::parse(&text, path)
+    }
+
+    /// [`AlignmentFile::load`] from text; `path` names the file in messages.
+    pub fn parse(text: &str, path: &Path) -> Result<AlignmentFile, Vec<InputError>> {
+        let raw: raw::AlignmentFile =
+            toml::from_str(text).map_err(|e| vec![toml_error(&e, text, path)])?;
+        let mut c = Checker::new(path, text);
+        // Keep the matrices as written (only checked): the file is the
+        // record of what calibrate produced.
+        fn keep(c: &mut Checker<'_>, rows: &Spanned<Vec<Vec<f64>>>, field: &str) -> [[f64; 3]; 3] {
+            match c.rotation(rows, field) {
+                Some(_) => std::array::from_fn(|i| std::array::from_fn(|j| rows.get_ref()[i][j])),
+                None => [[0.0; 3]; 3],
+            }
+        }
+        let c_t_b = keep(&mut c, &raw.body.c_t_b, "body.c_t_b");
+        let res = &raw.body.orthogonality_residual;
+        if !(res.get_ref().is_finite() && *res.get_ref() >= 0.0) {
+            c.push(
+                res.span(),
+                "body.orthogonality_residual",
+                format!(
+                    "{} is out of range; expected a finite number >= 0",
+                    res.get_ref()
+                ),
+            );
+        }
+        if raw.stations.is_empty() {
+            c.push(
+                0..0,
+                "stations",
+                "no stations; expected at least one [[stations]] table".to_string(),
+            );
+        }
+        let mut stations = Vec::with_capacity(raw.stations.len());
+        for (i, st) in raw.stations.iter().enumerate() {
+            let name = st.name.get_ref();
+            if name.trim().is_empty() {
+                c.push(
+                    st.name.span(),
+                    &format!("stations[{i}].name"),
+                    "empty; expected a station name".to_string(),
+                );
+            } else if raw.stations[..i].iter().any(|o| o.name.get_ref() == name) {
+                c.push(
+                    st.name.span(),
+                    &format!("stations[{i}].name"),
+                    format!("station {name:?} appears more than once"),
+                );
+            }
+            let c_g_n = keep(&mut c, &st.c_g_n, &format!("stations[{i}].c_g_n"));
+            stations.push(AlignmentStation {
+                name: name.clone(),
+                c_g_n,
+                euler_deg: st.euler_deg,
+                sigma_deg: st.sigma_deg,
+                poses: st.poses,
+            });
+        }
+        let body = AlignmentBody {
+            c_t_b,
+            orthogonality_residual: *res.get_ref(),
+        };
+        c.finish(AlignmentFile {
+            method: raw.method,
+            body,
+            stations,
+        })
+    }
+
+    /// The station called `name`.
+    pub fn station(&self, name: &str) -> Option<&AlignmentStation> {
+        self.stations.iter().find(|s| s.name == name)
+    }
+
+    /// The file in exactly the layout of `docs/calibration.md`, "ALIGN.toml", with the
+    /// angle tables inline and a comment per key. (`toml::to_string` of this
+    /// struct gives the same document, but writes `euler_deg` and
+    /// `sigma_deg` as `[stations.euler_deg]` sub-tables, since the toml
+    /// serializer never inlines a struct.) Every value goes through the toml
+    /// value serializer, so strings are escaped and floats keep full
+    /// round-trip precision.
+    pub fn to_toml_string(&self) -> String {
+        use std::fmt::Write;
+        fn value<T: Serialize + ?Sized>(v: &T) -> String {
+            let mut s = String::new();
+            // Serialising plain numbers, strings and arrays cannot fail.
+            let _ = v.serialize(toml::ser::ValueSerializer::new(&mut s));
+            s
+        }
+        // A matrix one row per line, so that a diff shows which row moved.
+        let matrix = |m: &[[f64; 3]; 3]| {
+            let rows: Vec<String> = m.iter().map(|r| format!("    {},\n", value(r))).collect();
+            format!("[\n{}]", rows.concat())
+        };
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "# trackfuse alignment file, written by `trackfuse calibrate`."
+        );
+        let _ = writeln!(s, "method = {}", value(self.method.as_str()));
+        let _ = writeln!(s, "\n[body]");
+        let _ = writeln!(s, "# C_t^b by rows, a proper rotation.");
+        let _ = writeln!(s, "c_t_b = {}", matrix(&self.body.c_t_b));
+        let _ = writeln!(
+            s,
+            "# Orthogonality residual of the raw estimate, before projection."
+        );
+        let _ = writeln!(
+            s,
+            "orthogonality_residual = {}",
+            value(&self.body.orthogonality_residual)
+        );
+        for st in &self.stations {
+            let _ = writeln!(s, "\n[[stations]]");
+            let _ = writeln!(s, "name = {}", value(st.name.as_str()));
+            let _ = writeln!(s, "# C_g^n by rows, a proper rotation.");
+            let _ = writeln!(s, "c_g_n = {}", matrix(&st.c_g_n));
+            let _ = writeln!(
+                s,
+                "# Its Table 2 angles (paper-notes.md) and their 1-sigma uncertainty, degrees."
+            );
+            let _ = writeln!(s, "euler_deg = {}", value(&st.euler_deg));
+            let _ = writeln!(s, "sigma_deg = {}", value(&st.sigma_deg));
+            let _ = writeln!(s, "# Pose rows used (0: C_g^n from the turntable rows).");
+            let _ = writeln!(s, "poses = {}", st.poses);
+        }
+        s
+    }
+}
