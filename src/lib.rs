@@ -16,7 +16,7 @@ pub mod config;
 pub mod error;
 pub mod files;
 pub mod fusion_run;
-pub mod plot;
+pub(crate) mod plot;
 pub mod replay;
 pub mod service;
 pub mod sim;

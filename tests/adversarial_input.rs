@@ -228,6 +228,10 @@ fn configs_that_would_abort_the_daemon_are_refused_by_check_config_and_run() {
 // ---------------------------------------------------------------------------
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "a table of 20 out-of-range flags, each case on the lines rustfmt gives it, then a 5-line loop over them; a function returning the table would be as long itself"
+)]
 fn numeric_flags_out_of_range_exit_2_with_the_range() {
     let dir = scratch("adv-flags");
     let session = dir.join("s.csv");
@@ -380,17 +384,46 @@ fn numeric_flags_out_of_range_exit_2_with_the_range() {
 // 3. Bounded offline readers.
 // ---------------------------------------------------------------------------
 
+/// `head`, then 300 MB of `fill`.
+fn stream_300mb(head: Vec<u8>, fill: u8) -> Stdin {
+    Stdin::Stream {
+        head,
+        fill,
+        len: 300_000_000,
+    }
+}
+
+/// `trackfuse replay` of `ahrs` and `tracker` with `config` (and the
+/// `extra` arguments) into `out`.
+fn replay(
+    config: &str,
+    ahrs: &str,
+    tracker: &str,
+    extra: &[&str],
+    out: &Path,
+    stdin: Stdin,
+) -> Out {
+    let mut args = vec![
+        "replay",
+        "--config",
+        config,
+        "--ahrs",
+        ahrs,
+        "--tracker",
+        tracker,
+    ];
+    args.extend_from_slice(extra);
+    args.extend(["--output", s(out)]);
+    run(&args, stdin)
+}
+
 #[test]
 fn endless_and_huge_inputs_are_errors_not_memory() {
     let dir = scratch("adv-bounded");
     let config = demo("config.toml");
     let out = dir.join("out.csv");
     let header = b"t_s,heading_deg,pitch_deg,roll_deg,f_x,f_y,f_z\n".to_vec();
-    let line_300mb = Stdin::Stream {
-        head: header.clone(),
-        fill: b'7',
-        len: 300_000_000,
-    };
+    let line_300mb = stream_300mb(header.clone(), b'7');
     let mut tried = 0;
 
     // replay: /dev/zero as A.csv, as T.csv, as the truth; a 300 MB line.
@@ -402,55 +435,21 @@ fn endless_and_huge_inputs_are_errors_not_memory() {
             "--ahrs" => ("/dev/zero".to_string(), demo("T.csv")),
             _ => (demo("A.csv"), "/dev/zero".to_string()),
         };
-        let o = run(
-            &[
-                "replay",
-                "--config",
-                &config,
-                "--ahrs",
-                &a,
-                "--tracker",
-                &t,
-                "--output",
-                s(&out),
-            ],
-            Stdin::Null,
-        );
+        let o = replay(&config, &a, &t, &[], &out, Stdin::Null);
         assert_refused(&o, &[needle, "line longer than 65536 bytes"]);
         tried += 1;
     }
-    let o = run(
-        &[
-            "replay",
-            "--config",
-            &config,
-            "--ahrs",
-            &demo("A.csv"),
-            "--tracker",
-            &demo("T.csv"),
-            "--truth",
-            "/dev/zero",
-            "--output",
-            s(&out),
-        ],
+    let o = replay(
+        &config,
+        &demo("A.csv"),
+        &demo("T.csv"),
+        &["--truth", "/dev/zero"],
+        &out,
         Stdin::Null,
     );
     assert_refused(&o, &["/dev/zero:1:65537", "line longer"]);
     tried += 1;
-    let o = run(
-        &[
-            "replay",
-            "--config",
-            &config,
-            "--ahrs",
-            "/dev/stdin",
-            "--tracker",
-            &demo("T.csv"),
-            "--output",
-            s(&out),
-        ],
-        line_300mb,
-    );
+    let o = replay(&config, "/dev/stdin", &demo("T.csv"), &[], &out, line_300mb);
     assert_refused(&o, &["/dev/stdin:2:65537", "line longer than 65536 bytes"]);
     tried += 1;
 
@@ -478,11 +477,7 @@ fn endless_and_huge_inputs_are_errors_not_memory() {
     assert_refused(&o, &["/dev/zero:1:1", "larger than 16777216 bytes"]);
     let o = run(
         &["calibrate", "--input", "/dev/stdin", "--output", s(&align)],
-        Stdin::Stream {
-            head: Vec::new(),
-            fill: b',',
-            len: 300_000_000,
-        },
+        stream_300mb(Vec::new(), b','),
     );
     assert_refused(&o, &["larger than 16777216 bytes"]);
     let o = run(
@@ -507,29 +502,17 @@ fn endless_and_huge_inputs_are_errors_not_memory() {
     let capture_head = b"# trackfuse capture 1\n# source ahrs\n# protocol text\n1.0 data ".to_vec();
     let o = run(
         &["decode", "--protocol", "text"],
-        Stdin::Stream {
-            head: capture_head,
-            fill: b'a',
-            len: 300_000_000,
-        },
+        stream_300mb(capture_head, b'a'),
     );
     assert_refused(&o, &["stdin:4:65537", "line longer than 65536 bytes"]);
     let o = run(
         &["decode", "--protocol", "text", "--input", "/dev/stdin"],
-        Stdin::Stream {
-            head: b"# trackfuse capture 1\n# ".to_vec(),
-            fill: b'#',
-            len: 300_000_000,
-        },
+        stream_300mb(b"# trackfuse capture 1\n# ".to_vec(), b'#'),
     );
     assert_refused(&o, &["line longer than 65536 bytes"]);
     let o = run(
         &["decode", "--protocol", "text"],
-        Stdin::Stream {
-            head: Vec::new(),
-            fill: 0,
-            len: 300_000_000,
-        },
+        stream_300mb(Vec::new(), 0),
     );
     assert_eq!(o.code(), Some(0), "{}", o.stderr);
     assert!(o.stderr.contains("decoded 0 samples"), "{}", o.stderr);

@@ -294,6 +294,10 @@ fn row_times(path: &Path) -> Vec<i64> {
 }
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one daemon run, its phases in order: started with a watcher on the stream, every consumer blocked for 30 s, let go, judged; each phase needs the daemon, the watcher, the client threads and the scrapes of the ones before"
+)]
 fn every_slow_consumer_blocked_for_30_s_leaves_the_stream_unchanged() {
     let _one_at_a_time = support::daemon::exclusive();
     let dir = support::scratch("adversarial-stream");
@@ -542,6 +546,10 @@ fn file_len(p: &Path) -> u64 {
 }
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one recording through a file-size limit set and lifted, then a restart into the same directory; each step works on the session directory, the scrapes and the files the step before left"
+)]
 fn a_full_disk_is_counted_and_the_recording_resumes_and_keeps_every_row() {
     let _one_at_a_time = support::daemon::exclusive();
     let dir = support::scratch("adversarial-disk-full");

@@ -440,6 +440,92 @@ fn keyed_subscriber(to: SocketAddr) -> Subscriber {
     s
 }
 
+/// Every kind of attack on the keyed client behind `relay` (of
+/// `session`), paced; returns how many of each kind were sent: 0 forged
+/// with another key, 1 unauthenticated, 2 genuine telegrams of another
+/// session (`others`, of `other_session`), 3 this session's replayed, 4
+/// a genuine one altered, 5 the handshake's cookie reply replayed, 6
+/// forged cookie replies, 7 genuine telegrams from another local socket,
+/// 8 a plain cookie reply.
+fn attack_from_the_path(
+    relay: &Relay,
+    session: u64,
+    others: &[Received],
+    other_session: u64,
+) -> [u64; 9] {
+    let wrong_key = AuthKey::new([0x5a; 32]);
+    let stranger = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut tried = [0u64; 9];
+    let far = unix_ns() + 3_600_000_000_000;
+    let mut pace = Pace(0);
+    for k in 0..200u32 {
+        let t = forged_pose(k, far + u64::from(k));
+        // 0: forged with another key; 1: unauthenticated.
+        relay.inject(&signed(&t, &wrong_key, session));
+        relay.inject(&plain(&t));
+        tried[0] += 1;
+        pace.tick();
+        tried[1] += 1;
+        pace.tick();
+    }
+    // 2: genuine telegrams of another session: the other client's,
+    // byte for byte as the daemon signed them.
+    for r in others {
+        relay.inject(&signed(&r.telegram, &key(), other_session));
+        tried[2] += 1;
+        pace.tick();
+    }
+    // 3: captured genuine telegrams of this very session, replayed.
+    for d in relay.captured(b"TFPA") {
+        relay.inject(&d);
+        tried[3] += 1;
+        pace.tick();
+    }
+    // 4: a genuine telegram altered (a position byte, CRC made right).
+    if let Some(mut d) = relay.captured(b"TFPA").pop() {
+        for bit in 0..50 {
+            d[24 + bit % 8] ^= 1 << (bit % 7);
+            let crc = crc32(&d[..92]);
+            d[92..96].copy_from_slice(&crc.to_le_bytes());
+            relay.inject(&d);
+            tried[4] += 1;
+            pace.tick();
+        }
+    }
+    // 5: the genuine cookie reply of the handshake, replayed; 6: 2000
+    // forged cookie replies answering plausible request numbers.
+    for d in relay.captured(b"TFCA") {
+        for _ in 0..10 {
+            relay.inject(&d);
+            tried[5] += 1;
+            pace.tick();
+        }
+    }
+    for k in 0..2000u64 {
+        let id = RequestId {
+            session,
+            number: k % 8,
+        };
+        relay.inject(&signed_cookie([(k % 251) as u8 + 1; 16], &wrong_key, id));
+        tried[6] += 1;
+        pace.tick();
+    }
+    // 7: all of it once more from another local socket.
+    let to = *relay.client.lock().unwrap();
+    for d in relay.captured(b"TFPA").iter().take(100) {
+        stranger.send_to(d, to.unwrap()).unwrap();
+        tried[7] += 1;
+        pace.tick();
+    }
+    // 8: a plain cookie reply from the path.
+    for k in 0..100u8 {
+        relay.inject(&plain_cookie([k + 1; 16]));
+        tried[8] += 1;
+        pace.tick();
+    }
+    tried
+}
+
 #[test]
 fn with_a_key_nothing_forged_or_replayed_is_accepted_even_from_the_path() {
     let _one_at_a_time = support::daemon::exclusive();
@@ -461,77 +547,9 @@ fn with_a_key_nothing_forged_or_replayed_is_accepted_even_from_the_path() {
     assert_none_forged("victim before", &before, relay.addr);
     let requests_before = victim.counters().requests_sent;
     let cookie_before = victim.cookie();
-    let wrong_key = AuthKey::new([0x5a; 32]);
-    let stranger = UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut tried = [0u64; 9];
     let (got, victim) = under_attack(victim, Duration::from_millis(2500), || {
-        let far = unix_ns() + 3_600_000_000_000;
-        let mut pace = Pace(0);
-        for k in 0..200u32 {
-            let t = forged_pose(k, far + u64::from(k));
-            // 0: forged with another key; 1: unauthenticated.
-            relay.inject(&signed(&t, &wrong_key, session));
-            relay.inject(&plain(&t));
-            tried[0] += 1;
-            pace.tick();
-            tried[1] += 1;
-            pace.tick();
-        }
-        // 2: genuine telegrams of another session: the other client's,
-        // byte for byte as the daemon signed them.
-        for r in &others {
-            relay.inject(&signed(&r.telegram, &key(), other_session));
-            tried[2] += 1;
-            pace.tick();
-        }
-        // 3: captured genuine telegrams of this very session, replayed.
-        for d in relay.captured(b"TFPA") {
-            relay.inject(&d);
-            tried[3] += 1;
-            pace.tick();
-        }
-        // 4: a genuine telegram altered (a position byte, CRC made right).
-        if let Some(mut d) = relay.captured(b"TFPA").pop() {
-            for bit in 0..50 {
-                d[24 + bit % 8] ^= 1 << (bit % 7);
-                let crc = crc32(&d[..92]);
-                d[92..96].copy_from_slice(&crc.to_le_bytes());
-                relay.inject(&d);
-                tried[4] += 1;
-                pace.tick();
-            }
-        }
-        // 5: the genuine cookie reply of the handshake, replayed; 6: 2000
-        // forged cookie replies answering plausible request numbers.
-        for d in relay.captured(b"TFCA") {
-            for _ in 0..10 {
-                relay.inject(&d);
-                tried[5] += 1;
-                pace.tick();
-            }
-        }
-        for k in 0..2000u64 {
-            let id = RequestId {
-                session,
-                number: k % 8,
-            };
-            relay.inject(&signed_cookie([(k % 251) as u8 + 1; 16], &wrong_key, id));
-            tried[6] += 1;
-            pace.tick();
-        }
-        // 7: all of it once more from another local socket.
-        let to = *relay.client.lock().unwrap();
-        for d in relay.captured(b"TFPA").iter().take(100) {
-            stranger.send_to(d, to.unwrap()).unwrap();
-            tried[7] += 1;
-            pace.tick();
-        }
-        // 8: a plain cookie reply from the path.
-        for k in 0..100u8 {
-            relay.inject(&plain_cookie([k + 1; 16]));
-            tried[8] += 1;
-            pace.tick();
-        }
+        tried = attack_from_the_path(&relay, session, &others, other_session);
     });
     let c = *victim.counters();
     let total: u64 = tried.iter().sum();
@@ -822,6 +840,65 @@ fn holder_socket(addr: SocketAddr) -> Option<UdpSocket> {
     Some(s)
 }
 
+/// A subscribe request with `cookie`.
+fn subscribe_datagram(cookie: Cookie) -> [u8; DATAGRAM_LEN] {
+    let mut req = [0u8; DATAGRAM_LEN];
+    SubscriptionRequest {
+        op: Op::Subscribe,
+        cookie,
+    }
+    .encode(&mut req);
+    req
+}
+
+/// `n` leases of the daemon at `listen`, from 64 hosts of 127.0.2.0/24,
+/// each through the cookie handshake; returns the holders' sockets.
+fn hold_leases(listen: SocketAddr, n: usize) -> Vec<UdpSocket> {
+    let mut holders = Vec::new();
+    for attempt in 0..8192u16 {
+        if holders.len() == n {
+            break;
+        }
+        let host = 1 + (attempt % 64) as u8;
+        let port = 20_000 + attempt / 64;
+        let Some(s) = holder_socket(SocketAddr::from(([127, 0, 2, host], port))) else {
+            continue;
+        };
+        s.send_to(&subscribe_datagram(Cookie::ZERO), listen)
+            .unwrap();
+        let mut b = [0u8; 256];
+        let cookie = loop {
+            let (n, _) = s.recv_from(&mut b).expect("a cookie for a holder");
+            if let Ok(r) = CookieReply::decode(&b[..n]) {
+                break r.cookie;
+            }
+        };
+        s.send_to(&subscribe_datagram(cookie), listen).unwrap();
+        holders.push(s);
+    }
+    holders
+}
+
+/// Subscribe requests to `listen` from outside allow (127.0.3.1),
+/// `per_s` a second on schedule from `start` for `span`; returns how many
+/// were sent.
+fn flood_from_outside(listen: SocketAddr, start: Instant, span: Duration, per_s: f64) -> u64 {
+    let sock = UdpSocket::bind("127.0.3.1:0").unwrap();
+    let req = subscribe_datagram(Cookie::ZERO);
+    let mut n = 0u64;
+    while start.elapsed() < span {
+        // `per_s` a second, on schedule (the datagrams due by now).
+        let due = (start.elapsed().as_secs_f64() * per_s) as u64;
+        while n < due {
+            if sock.send_to(&req, listen).is_ok() {
+                n += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    n
+}
+
 struct Window {
     fused_hz: f64,
     victim_hz: f64,
@@ -851,38 +928,7 @@ fn a_flood_from_outside_allow_leaves_4096_leases_and_the_stream_alone() {
     // The victim, then 4095 leases from 64 hosts of 127.0.2.0/24.
     let mut victim = daemon.subscribe();
     let t0 = Instant::now();
-    let mut holders = Vec::new();
-    for attempt in 0..8192u16 {
-        if holders.len() == 4095 {
-            break;
-        }
-        let host = 1 + (attempt % 64) as u8;
-        let port = 20_000 + attempt / 64;
-        let Some(s) = holder_socket(SocketAddr::from(([127, 0, 2, host], port))) else {
-            continue;
-        };
-        let mut req = [0u8; DATAGRAM_LEN];
-        SubscriptionRequest {
-            op: Op::Subscribe,
-            cookie: Cookie::ZERO,
-        }
-        .encode(&mut req);
-        s.send_to(&req, daemon.listen).unwrap();
-        let mut b = [0u8; 256];
-        let cookie = loop {
-            let (n, _) = s.recv_from(&mut b).expect("a cookie for a holder");
-            if let Ok(r) = CookieReply::decode(&b[..n]) {
-                break r.cookie;
-            }
-        };
-        SubscriptionRequest {
-            op: Op::Subscribe,
-            cookie,
-        }
-        .encode(&mut req);
-        s.send_to(&req, daemon.listen).unwrap();
-        holders.push(s);
-    }
+    let holders = hold_leases(daemon.listen, 4095);
     let deadline = Instant::now() + Duration::from_secs(5);
     while metric(http, "trackfuse_subscribers") < 4096.0 {
         assert!(
@@ -912,25 +958,7 @@ fn a_flood_from_outside_allow_leaves_4096_leases_and_the_stream_alone() {
                 if !flood {
                     return 0u64;
                 }
-                let sock = UdpSocket::bind("127.0.3.1:0").unwrap();
-                let mut req = [0u8; DATAGRAM_LEN];
-                SubscriptionRequest {
-                    op: Op::Subscribe,
-                    cookie: Cookie::ZERO,
-                }
-                .encode(&mut req);
-                let mut n = 0u64;
-                while start.elapsed() < span {
-                    // 50 a millisecond, on schedule.
-                    let due = (start.elapsed().as_secs_f64() * FLOOD_PER_S) as u64;
-                    while n < due {
-                        if sock.send_to(&req, daemon.listen).is_ok() {
-                            n += 1;
-                        }
-                    }
-                    std::thread::sleep(Duration::from_micros(500));
-                }
-                n
+                flood_from_outside(daemon.listen, start, span, FLOOD_PER_S)
             });
             let got = collect(victim, span);
             (got, flooder.join().unwrap())

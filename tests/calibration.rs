@@ -188,14 +188,38 @@ fn the_turning_sense_is_read_from_the_data() {
 /// unoptimised build.
 const SEEDS: u64 = 200;
 
-#[test]
-fn noisy_sessions_joint_meets_the_targets_beats_the_paper_5x_and_its_sigmas_are_honest() {
+/// The figures of the noisy sessions: per seed, degrees.
+struct NoisyFigures {
+    /// C_t^b error, joint and paper.
+    jx: Vec<f64>,
+    px: Vec<f64>,
+    /// C_g^n error of the pose station, joint and paper.
+    jy: Vec<f64>,
+    py: Vec<f64>,
+    /// C_g^n error of the turntable station, joint.
+    jy_tt: Vec<f64>,
+    /// Error over claimed sigma: per angle of every station, and per body
+    /// axis of C_t^b.
+    z_station: Vec<f64>,
+    z_body: Vec<f64>,
+    /// Per-pose scatter (SD) of yaw, pitch, roll at the pose station.
+    scatter_paper: Vec<[f64; 3]>,
+    scatter_joint: Vec<[f64; 3]>,
+    /// The AHRS noise the joint method estimated.
+    tilt: Vec<f64>,
+    heading: Vec<f64>,
+    /// Rows of these clean sessions called outliers.
+    false_outliers: usize,
+}
+
+/// Both methods on `seeds` simulated sessions of the setup.
+fn noisy_figures(seeds: u64) -> NoisyFigures {
     let (mut jx, mut px, mut jy, mut py, mut jy_tt) = (vec![], vec![], vec![], vec![], vec![]);
     let (mut z_station, mut z_body) = (vec![], vec![]);
     let (mut scatter_paper, mut scatter_joint) = (vec![[0.0; 3]; 0], vec![[0.0; 3]; 0]);
     let (mut tilt, mut heading) = (vec![], vec![]);
     let mut false_outliers = 0;
-    for seed in 0..SEEDS {
+    for seed in 0..seeds {
         let sim = simulate_session(&SessionSimSpec::paper(1000 + seed));
         let session = sim.to_session();
         let joint = solve_joint(&session, &sim.target, &JointOptions::default()).unwrap();
@@ -249,6 +273,38 @@ fn noisy_sessions_joint_meets_the_targets_beats_the_paper_5x_and_its_sigmas_are_
         heading.push(deg(joint.noise.ahrs_heading));
         false_outliers += joint.outliers.len();
     }
+    NoisyFigures {
+        jx,
+        px,
+        jy,
+        py,
+        jy_tt,
+        z_station,
+        z_body,
+        scatter_paper,
+        scatter_joint,
+        tilt,
+        heading,
+        false_outliers,
+    }
+}
+
+#[test]
+fn noisy_sessions_joint_meets_the_targets_beats_the_paper_5x_and_its_sigmas_are_honest() {
+    let NoisyFigures {
+        jx,
+        px,
+        jy,
+        py,
+        jy_tt,
+        z_station,
+        z_body,
+        scatter_paper,
+        scatter_joint,
+        tilt,
+        heading,
+        false_outliers,
+    } = noisy_figures(SEEDS);
     let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
     let line = |name: &str, v: &[f64]| {
         eprintln!(
@@ -525,62 +581,98 @@ fn column_of(csv: &str, line: usize, field: usize) -> usize {
     l.split(',').take(field).map(|f| f.len() + 1).sum::<usize>() + 1
 }
 
-#[test]
-fn bad_session_files_are_rejected_with_line_column_and_field() {
-    let (sim, csv) = valid_csv();
-    // A missing column in the header.
-    let no_yz = csv.replacen(",y_z", "", 1);
-    expect_bad(
-        "missing-column",
-        &no_yz,
-        Method::Joint,
-        &["SESSION.csv:2:", "y_z", "missing column"],
-    );
+/// `csv` with the last field of line `line` (1-based) cut off.
+fn without_last_field(csv: &str, line: usize) -> String {
+    csv.lines()
+        .enumerate()
+        .map(|(i, s)| {
+            if i + 1 == line {
+                s.rsplit_once(',').unwrap().0.to_string()
+            } else {
+                s.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// `csv` with the point x_t of line `line` (1-based) measured on top of o.
+fn x_t_on_o(csv: &str, line: usize) -> String {
+    let fields: Vec<String> = csv
+        .lines()
+        .nth(line - 1)
+        .unwrap()
+        .split(',')
+        .map(str::to_string)
+        .collect();
+    let mut moved = csv.to_string();
+    for k in 0..3 {
+        moved = replace_field(&moved, line, 9 + k, &fields[6 + k]);
+    }
+    moved
+}
+
+/// `csv` without the lines holding `phase` (`,turntable-y,`), but for
+/// the lines `keep` (1-based).
+fn keeping_of_phase(csv: &str, phase: &str, keep: &[usize]) -> String {
+    csv.lines()
+        .enumerate()
+        .filter(|(i, s)| !s.contains(phase) || keep.contains(&(i + 1)))
+        .map(|(_, s)| s)
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// Every way one row of the valid session `csv` of `sim` can be wrong (a
+/// field not a number, not finite, empty, out of range; an unknown phase,
+/// a duplicate or fractional step; a field missing; points that are not
+/// the rigid target), each refused at the row's line.
+fn expect_bad_rows(sim: &SimulatedSession, csv: &str) {
     // A non-number, NaN and inf.
-    let l = line_of(&sim, "turntable", Phase::TurntableX, 4);
-    let col = column_of(&csv, l, 6);
+    let l = line_of(sim, "turntable", Phase::TurntableX, 4);
+    let col = column_of(csv, l, 6);
     expect_bad(
         "non-number",
-        &replace_field(&csv, l, 6, "12.3.4"),
+        &replace_field(csv, l, 6, "12.3.4"),
         Method::Joint,
         &[&format!("SESSION.csv:{l}:{col}: o_x"), "not a number"],
     );
     expect_bad(
         "nan",
-        &replace_field(&csv, l, 3, "NaN"),
+        &replace_field(csv, l, 3, "NaN"),
         Method::Joint,
         &[&format!(":{l}:"), "heading_deg", "not a finite number"],
     );
     expect_bad(
         "inf",
-        &replace_field(&csv, l, 11, "inf"),
+        &replace_field(csv, l, 11, "inf"),
         Method::Paper,
         &[&format!(":{l}:"), "x_z", "not a finite number"],
     );
     expect_bad(
         "empty",
-        &replace_field(&csv, l, 8, ""),
+        &replace_field(csv, l, 8, ""),
         Method::Joint,
         &[&format!(":{l}:"), "o_z", "empty"],
     );
     expect_bad(
         "pitch",
-        &replace_field(&csv, l, 4, "95"),
+        &replace_field(csv, l, 4, "95"),
         Method::Joint,
         &[&format!(":{l}:"), "pitch_deg", "out of range"],
     );
     // An unknown phase.
     expect_bad(
         "phase",
-        &replace_field(&csv, l, 1, "turntable-w"),
+        &replace_field(csv, l, 1, "turntable-w"),
         Method::Joint,
         &[&format!(":{l}:"), "phase", "unknown phase \"turntable-w\""],
     );
     // A duplicate step.
-    let first = line_of(&sim, "turntable", Phase::TurntableX, 3);
+    let first = line_of(sim, "turntable", Phase::TurntableX, 3);
     expect_bad(
         "duplicate",
-        &replace_field(&csv, l, 2, "3"),
+        &replace_field(csv, l, 2, "3"),
         Method::Joint,
         &[
             &format!(":{l}:"),
@@ -592,44 +684,21 @@ fn bad_session_files_are_rejected_with_line_column_and_field() {
     );
     expect_bad(
         "step",
-        &replace_field(&csv, l, 2, "3.5"),
+        &replace_field(csv, l, 2, "3.5"),
         Method::Joint,
         &[&format!(":{l}:"), "step", "not an integer"],
     );
     // A row with a field missing.
-    let short: String = csv
-        .lines()
-        .enumerate()
-        .map(|(i, s)| {
-            if i + 1 == l {
-                s.rsplit_once(',').unwrap().0.to_string()
-            } else {
-                s.to_string()
-            }
-        })
-        .collect::<Vec<_>>()
-        .join("\n");
     expect_bad(
         "short",
-        &short,
+        &without_last_field(csv, l),
         Method::Joint,
         &[&format!(":{l}:"), "y_z", "expected 15 fields, found 14"],
     );
     // Points that are not the rigid target: x_t measured on top of o.
-    let fields: Vec<String> = csv
-        .lines()
-        .nth(l - 1)
-        .unwrap()
-        .split(',')
-        .map(str::to_string)
-        .collect();
-    let mut moved = csv.clone();
-    for k in 0..3 {
-        moved = replace_field(&moved, l, 9 + k, &fields[6 + k]);
-    }
     expect_bad(
         "rigid",
-        &moved,
+        &x_t_on_o(csv, l),
         Method::Joint,
         &[
             &format!(":{l}:"),
@@ -638,17 +707,26 @@ fn bad_session_files_are_rejected_with_line_column_and_field() {
             "tolerance 0.500 mm",
         ],
     );
+}
+
+#[test]
+fn bad_session_files_are_rejected_with_line_column_and_field() {
+    let (sim, csv) = valid_csv();
+    // A missing column in the header.
+    let no_yz = csv.replacen(",y_z", "", 1);
+    expect_bad(
+        "missing-column",
+        &no_yz,
+        Method::Joint,
+        &["SESSION.csv:2:", "y_z", "missing column"],
+    );
+    // One field or the points of a row wrong: refused at its line.
+    expect_bad_rows(&sim, &csv);
     // A turntable phase with too few rows for a circle.
     let keep: Vec<usize> = (1..=2)
         .map(|s| line_of(&sim, "turntable", Phase::TurntableY, s))
         .collect();
-    let few: String = csv
-        .lines()
-        .enumerate()
-        .filter(|(i, s)| !s.contains(",turntable-y,") || keep.contains(&(i + 1)))
-        .map(|(_, s)| s)
-        .collect::<Vec<_>>()
-        .join("\n");
+    let few = keeping_of_phase(&csv, ",turntable-y,", &keep);
     for method in [Method::Joint, Method::Paper] {
         expect_bad(
             "few",

@@ -303,23 +303,9 @@ fn joint_calibration_writes_the_alignment_file_that_check_config_loads() {
     assert!(err.contains("\"turntable\", \"poses\""), "{err}");
 }
 
-#[test]
-fn paper_method_writes_paper_and_prints_tables_2_and_3() {
-    let dir = scratch("paper");
-    let (session, truth_path) = simulate(&dir, 7, &[]);
-    let align_path = dir.join("ALIGN.toml");
-    let report = dir.join("P.svg");
-    let o = calibrate(
-        &session,
-        &align_path,
-        &["--method", "paper", "--report", s(&report)],
-    );
-    assert!(o.status.success(), "{}", stderr(&o));
-    let listing = stdout(&o);
-    println!("{listing}");
-    assert!(listing.contains("method paper"), "{listing}");
-
-    // The circle of each turntable phase, with both turning angles.
+/// A circle row for each turntable phase in the `listing`, each with
+/// both turning angles: 40 stops of 9 degrees.
+fn assert_circle_rows(listing: &str) {
     for phase in ["turntable-x", "turntable-y", "turntable-z"] {
         let row = listing
             .lines()
@@ -336,18 +322,13 @@ fn paper_method_writes_paper_and_prints_tables_2_and_3() {
             assert!((t.abs() - 351.0).abs() < 1.0, "40 stops of 9 deg: {row}");
         }
     }
-    assert!(listing.contains("orthogonality residual"), "{listing}");
+}
 
-    // Table 2 for the pose station: per pose a label "k line L" and three
-    // matrix rows ending in the Yaw, Pitch and Roll angles.
-    let t2 = listing
-        .find("Table 2: per-pose C_g^n and Euler angles (deg)")
-        .unwrap_or_else(|| panic!("no Table 2\n{listing}"));
-    assert!(
-        listing[..t2].contains("Station poses: 12 poses"),
-        "{listing}"
-    );
-    let text = std::fs::read_to_string(&session).unwrap();
+/// Table 2 (`table`, from its title on) of the 12 poses of `session`: per
+/// pose a label "k line L" and three matrix rows ending in the Yaw, Pitch
+/// and Roll angles.
+fn assert_table2(table: &str, session: &Path) {
+    let text = std::fs::read_to_string(session).unwrap();
     let pose_lines: Vec<usize> = text
         .lines()
         .enumerate()
@@ -355,7 +336,7 @@ fn paper_method_writes_paper_and_prints_tables_2_and_3() {
         .map(|(i, _)| i + 1)
         .collect();
     assert_eq!(pose_lines.len(), 12);
-    let table2: Vec<&str> = listing[t2..].lines().skip(2).take(36).collect();
+    let table2: Vec<&str> = table.lines().skip(2).take(36).collect();
     for (k, &line) in pose_lines.iter().enumerate() {
         let rows = &table2[3 * k..3 * k + 3];
         assert!(
@@ -377,6 +358,38 @@ fn paper_method_writes_paper_and_prints_tables_2_and_3() {
             assert!(nums[3].abs() <= 180.0, "{row}");
         }
     }
+}
+
+#[test]
+fn paper_method_writes_paper_and_prints_tables_2_and_3() {
+    let dir = scratch("paper");
+    let (session, truth_path) = simulate(&dir, 7, &[]);
+    let align_path = dir.join("ALIGN.toml");
+    let report = dir.join("P.svg");
+    let o = calibrate(
+        &session,
+        &align_path,
+        &["--method", "paper", "--report", s(&report)],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let listing = stdout(&o);
+    println!("{listing}");
+    assert!(listing.contains("method paper"), "{listing}");
+
+    // The circle of each turntable phase, with both turning angles.
+    assert_circle_rows(&listing);
+    assert!(listing.contains("orthogonality residual"), "{listing}");
+
+    // Table 2 for the pose station: per pose a label "k line L" and three
+    // matrix rows ending in the Yaw, Pitch and Roll angles.
+    let t2 = listing
+        .find("Table 2: per-pose C_g^n and Euler angles (deg)")
+        .unwrap_or_else(|| panic!("no Table 2\n{listing}"));
+    assert!(
+        listing[..t2].contains("Station poses: 12 poses"),
+        "{listing}"
+    );
+    assert_table2(&listing[t2..], &session);
 
     // Table 3 for both stations (the turntable station gets it alone):
     // Max, Min, Average and both standard deviations of yaw, pitch, roll.

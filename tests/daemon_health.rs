@@ -50,6 +50,73 @@ fn is_name(s: &str, colons: bool) -> bool {
         && chars.all(|c| c.is_ascii_alphanumeric() || c == '_' || (colons && c == ':'))
 }
 
+/// The labels `{k="v",...}` that `rest` (a sample line after its name)
+/// starts with, each as `k=v` with the escapes undone, and the text after
+/// them; none when `rest` does not start with `{`. `at` names the line.
+fn parse_labels<'a>(rest: &'a str, at: &str) -> (Vec<String>, &'a str) {
+    let mut labels = Vec::new();
+    let Some(mut body) = rest.strip_prefix('{') else {
+        return (labels, rest);
+    };
+    loop {
+        if let Some(after) = body.strip_prefix('}') {
+            return (labels, after);
+        }
+        let (key, after) = body.split_once("=\"").expect(at);
+        assert!(is_name(key, false), "bad label name: {at}");
+        let mut value = String::new();
+        let mut chars = after.char_indices();
+        let end = loop {
+            match chars.next().expect(at) {
+                (j, '"') => break j + 1,
+                (_, '\\') => match chars.next().expect(at).1 {
+                    'n' => value.push('\n'),
+                    c @ ('\\' | '"') => value.push(c),
+                    c => panic!("bad escape \\{c}: {at}"),
+                },
+                (_, c) => value.push(c),
+            }
+        };
+        labels.push(format!("{key}={value}"));
+        body = &after[end..];
+        body = body.strip_prefix(',').unwrap_or(body);
+    }
+}
+
+/// Every TYPE has samples; a histogram's buckets are cumulative and end
+/// at `+Inf` with its `_count`.
+fn check_families(
+    values: &BTreeMap<String, BTreeMap<String, f64>>,
+    types: &BTreeMap<String, String>,
+) {
+    for (family, kind) in types {
+        if kind == "histogram" {
+            let buckets = &values[&format!("{family}_bucket")];
+            let mut bounds: Vec<(f64, f64)> = buckets
+                .iter()
+                .map(|(k, v)| {
+                    let le = k.strip_prefix("le=").unwrap();
+                    let le = if le == "+Inf" {
+                        f64::INFINITY
+                    } else {
+                        le.parse().unwrap()
+                    };
+                    (le, *v)
+                })
+                .collect();
+            bounds.sort_by(|a, b| a.0.total_cmp(&b.0));
+            assert!(bounds.windows(2).all(|w| w[0].1 <= w[1].1), "{bounds:?}");
+            assert_eq!(bounds.last().unwrap().0, f64::INFINITY);
+            assert_eq!(
+                bounds.last().unwrap().1,
+                values[&format!("{family}_count")][""]
+            );
+        } else {
+            assert!(values.contains_key(family), "TYPE {family} without samples");
+        }
+    }
+}
+
 /// The text exposition format 0.0.4, strictly: every line a `# HELP`, a
 /// `# TYPE` or `name{labels} value`; every sample's family has exactly
 /// one HELP and one TYPE, given before its first sample; counters are
@@ -90,35 +157,7 @@ fn parse_strict(text: &str) -> Scrape {
         let name_end = line.find(['{', ' ']).expect(&at);
         let name = &line[..name_end];
         assert!(is_name(name, true), "bad name: {at}");
-        let mut rest = &line[name_end..];
-        let mut labels = Vec::new();
-        if let Some(body) = rest.strip_prefix('{') {
-            let mut body = body;
-            loop {
-                if let Some(after) = body.strip_prefix('}') {
-                    rest = after;
-                    break;
-                }
-                let (key, after) = body.split_once("=\"").expect(&at);
-                assert!(is_name(key, false), "bad label name: {at}");
-                let mut value = String::new();
-                let mut chars = after.char_indices();
-                let end = loop {
-                    match chars.next().expect(&at) {
-                        (j, '"') => break j + 1,
-                        (_, '\\') => match chars.next().expect(&at).1 {
-                            'n' => value.push('\n'),
-                            c @ ('\\' | '"') => value.push(c),
-                            c => panic!("bad escape \\{c}: {at}"),
-                        },
-                        (_, c) => value.push(c),
-                    }
-                };
-                labels.push(format!("{key}={value}"));
-                body = &after[end..];
-                body = body.strip_prefix(',').unwrap_or(body);
-            }
-        }
+        let (mut labels, rest) = parse_labels(&line[name_end..], &at);
         let value_text = rest.strip_prefix(' ').expect(&at);
         assert!(!value_text.contains(' '), "trailing text: {at}");
         let value = match value_text {
@@ -160,32 +199,7 @@ fn parse_strict(text: &str) -> Scrape {
             "duplicate sample: {at}"
         );
     }
-    for (family, kind) in &types {
-        if kind == "histogram" {
-            let buckets = &values[&format!("{family}_bucket")];
-            let mut bounds: Vec<(f64, f64)> = buckets
-                .iter()
-                .map(|(k, v)| {
-                    let le = k.strip_prefix("le=").unwrap();
-                    let le = if le == "+Inf" {
-                        f64::INFINITY
-                    } else {
-                        le.parse().unwrap()
-                    };
-                    (le, *v)
-                })
-                .collect();
-            bounds.sort_by(|a, b| a.0.total_cmp(&b.0));
-            assert!(bounds.windows(2).all(|w| w[0].1 <= w[1].1), "{bounds:?}");
-            assert_eq!(bounds.last().unwrap().0, f64::INFINITY);
-            assert_eq!(
-                bounds.last().unwrap().1,
-                values[&format!("{family}_count")][""]
-            );
-        } else {
-            assert!(values.contains_key(family), "TYPE {family} without samples");
-        }
-    }
+    check_families(&values, &types);
     Scrape {
         at: Instant::now(),
         values,
@@ -266,6 +280,10 @@ fn status_command(args: &[&str]) -> std::process::Output {
 }
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one daemon on a timed scenario, scraped at set scenario times in order (in view, bad clients, in the occlusion, the beam back); each phase waits for its time and compares with the scrapes of the phases before"
+)]
 fn metrics_follow_the_stream_and_survive_bad_clients() {
     let _one_at_a_time = support::daemon::exclusive();
     let dir = support::scratch("health");

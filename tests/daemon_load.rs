@@ -14,14 +14,16 @@
 mod support;
 
 use std::io::Read as _;
-use std::net::{TcpStream, UdpSocket};
+use std::net::{SocketAddr, TcpStream, UdpSocket};
+use std::path::Path;
 use std::process::Command;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-use std::thread;
+use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
 use support::daemon::{Daemon, assert_sane, collect, config_for};
+use trackfuse::client::{ClientCounters, Received};
 use trackfuse::sim::devices::{DeviceOptions, SimulatedDevices};
 use trackfuse::sim::scenario::Scenario;
 use trackfuse_core::fused::Mode;
@@ -109,6 +111,29 @@ fn status_field(status: &str, name: &str) -> u64 {
         .unwrap_or_else(|| panic!("no {name} in /proc/PID/status"))
 }
 
+/// `SUBSCRIBERS` subscribers of `daemon`, each on a thread of its own that
+/// collects what comes from `settle_end` to `measure_end`.
+fn measuring_subscribers(
+    daemon: &Daemon,
+    settle_end: Instant,
+    measure_end: Instant,
+) -> Vec<JoinHandle<(Vec<Received>, ClientCounters)>> {
+    (0..SUBSCRIBERS)
+        .map(|_| {
+            let mut sub = daemon.subscribe();
+            thread::spawn(move || {
+                // Read (and forget) what comes while the daemon settles, so
+                // that no backlog is counted.
+                while Instant::now() < settle_end {
+                    let _ = sub.recv(settle_end - Instant::now());
+                }
+                let telegrams = collect(&mut sub, measure_end - Instant::now());
+                (telegrams, *sub.counters())
+            })
+        })
+        .collect()
+}
+
 #[test]
 #[ignore = "a 40 s measurement: cargo test --release --test daemon_load -- --ignored --nocapture"]
 fn daemon_at_400_hz_with_8_subscribers_is_light() {
@@ -136,20 +161,7 @@ fn daemon_at_400_hz_with_8_subscribers_is_light() {
     let pid = daemon.pid();
     let settle_end = Instant::now() + SETTLE;
     let measure_end = settle_end + MEASURE;
-    let subscribers: Vec<_> = (0..SUBSCRIBERS)
-        .map(|_| {
-            let mut sub = daemon.subscribe();
-            thread::spawn(move || {
-                // Read (and forget) what comes while the daemon settles, so
-                // that no backlog is counted.
-                while Instant::now() < settle_end {
-                    let _ = sub.recv(settle_end - Instant::now());
-                }
-                let telegrams = collect(&mut sub, measure_end - Instant::now());
-                (telegrams, *sub.counters())
-            })
-        })
-        .collect();
+    let subscribers = measuring_subscribers(&daemon, settle_end, measure_end);
 
     thread::sleep(settle_end.saturating_duration_since(Instant::now()));
     let before = usage(pid);
@@ -228,6 +240,38 @@ fn daemon_at_400_hz_with_8_subscribers_is_light() {
     assert!(status.success(), "{status:?}");
 }
 
+/// The increase of `f` from `before` to `after`, summed over the threads.
+fn increase(before: &[Usage], after: &[Usage], f: impl Fn(&Usage) -> u64) -> u64 {
+    before.iter().zip(after).map(|(b, a)| f(a) - f(b)).sum()
+}
+
+/// Reads the AHRS pty at `path` until `stop` and, at every fourth line,
+/// sends a 96-byte datagram to each of `targets`: the daemon's I/O
+/// without its processing.
+fn relay_ahrs_lines(path: &Path, targets: &[SocketAddr], stop: &AtomicBool) {
+    let mut port = serialport::new(path.to_string_lossy(), 115_200)
+        .timeout(Duration::from_secs(1))
+        .open_native()
+        .unwrap();
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let telegram = [0u8; 96];
+    let mut buf = [0u8; 4096];
+    let mut lines = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        let Ok(n) = port.read(&mut buf) else {
+            continue;
+        };
+        for _ in buf[..n].iter().filter(|&&b| b == b'\n') {
+            lines += 1;
+            if lines.is_multiple_of(4) {
+                for t in targets {
+                    let _ = sock.send_to(&telegram, t);
+                }
+            }
+        }
+    }
+}
+
 /// The floor under the same load: what the machine charges for the I/O
 /// alone. Two plain threads in this process do what the daemon's one
 /// thread does, with no processing: one reads the AHRS pty (blocking,
@@ -276,32 +320,11 @@ fn bare_relay_floor_at_the_same_load() {
         })
         .collect();
     let (tid_tx, tid_rx) = std::sync::mpsc::channel();
-    let ahrs_path = devices.ahrs_path();
     let ahrs = {
-        let (stop, tid_tx) = (stop.clone(), tid_tx.clone());
+        let (path, stop, tid_tx) = (devices.ahrs_path(), stop.clone(), tid_tx.clone());
         thread::spawn(move || {
             tid_tx.send(thread_id()).unwrap();
-            let mut port = serialport::new(ahrs_path.to_string_lossy(), 115_200)
-                .timeout(Duration::from_secs(1))
-                .open_native()
-                .unwrap();
-            let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
-            let telegram = [0u8; 96];
-            let mut buf = [0u8; 4096];
-            let mut lines = 0u64;
-            while !stop.load(Ordering::Relaxed) {
-                let Ok(n) = port.read(&mut buf) else {
-                    continue;
-                };
-                for _ in buf[..n].iter().filter(|&&b| b == b'\n') {
-                    lines += 1;
-                    if lines.is_multiple_of(4) {
-                        for t in &targets {
-                            let _ = sock.send_to(&telegram, t);
-                        }
-                    }
-                }
-            }
+            relay_ahrs_lines(&path, &targets, &stop);
         })
     };
     let tracker_addr = devices.tracker_addr();
@@ -333,26 +356,10 @@ fn bare_relay_floor_at_the_same_load() {
     }
     let secs = (after[0].at - before[0].at).as_secs_f64();
     let (tck, tck_source) = clock_ticks();
-    let ticks: u64 = before
-        .iter()
-        .zip(&after)
-        .map(|(b, a)| (a.utime + a.stime) - (b.utime + b.stime))
-        .sum();
-    let run_ns: u64 = before
-        .iter()
-        .zip(&after)
-        .map(|(b, a)| a.run_ns - b.run_ns)
-        .sum();
-    let voluntary: u64 = before
-        .iter()
-        .zip(&after)
-        .map(|(b, a)| a.voluntary - b.voluntary)
-        .sum();
-    let involuntary: u64 = before
-        .iter()
-        .zip(&after)
-        .map(|(b, a)| a.involuntary - b.involuntary)
-        .sum();
+    let ticks = increase(&before, &after, |u| u.utime + u.stime);
+    let run_ns = increase(&before, &after, |u| u.run_ns);
+    let voluntary = increase(&before, &after, |u| u.voluntary);
+    let involuntary = increase(&before, &after, |u| u.involuntary);
     println!(
         "bare relay (2 threads, no processing): CPU {:.3} % of one core (utime+stime {ticks} ticks at CLK_TCK {tck} ({tck_source})); schedstat {:.3} %; context switches {:.0}/s voluntary (wake-ups), {:.0}/s involuntary; {:.0} datagrams/s sent",
         ticks as f64 / tck / secs * 100.0,

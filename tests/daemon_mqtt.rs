@@ -51,6 +51,31 @@ fn connection_states(sub: &Subscriber) -> Vec<(String, bool)> {
         .collect()
 }
 
+/// Every message is valid 2.1 JSON, not retained, headerIds rise by one,
+/// about 10 a second; returns their JSON.
+fn valid_visualizations(messages: &[Message]) -> Vec<Value> {
+    let v = schema("visualization.schema");
+    let values: Vec<Value> = messages.iter().map(Message::json).collect();
+    for value in &values {
+        let errors: Vec<String> = v.iter_errors(value).map(|e| e.to_string()).collect();
+        assert!(errors.is_empty(), "{value}: {errors:?}");
+    }
+    let ids: Vec<u64> = values
+        .iter()
+        .map(|v| v["headerId"].as_u64().unwrap())
+        .collect();
+    assert!(ids.windows(2).all(|w| w[1] == w[0] + 1), "{ids:?}");
+    assert!(messages.iter().all(|m| !m.retain));
+    let span_s =
+        (messages.last().unwrap().received_unix_ns - messages[0].received_unix_ns) as f64 * 1e-9;
+    let rate = (messages.len() - 1) as f64 / span_s;
+    assert!(
+        (8.0..=11.0).contains(&rate),
+        "{rate} messages/s for rate_hz = 10"
+    );
+    values
+}
+
 #[test]
 fn visualization_positions_match_the_udp_telegrams() {
     let _one_at_a_time = support::daemon::exclusive();
@@ -75,26 +100,7 @@ fn visualization_positions_match_the_udp_telegrams() {
         "{status:?} {took:?}"
     );
 
-    // Every message is valid 2.1 JSON, headerIds rise by one, ~10 Hz.
-    let v = schema("visualization.schema");
-    let values: Vec<Value> = messages.iter().map(Message::json).collect();
-    for value in &values {
-        let errors: Vec<String> = v.iter_errors(value).map(|e| e.to_string()).collect();
-        assert!(errors.is_empty(), "{value}: {errors:?}");
-    }
-    let ids: Vec<u64> = values
-        .iter()
-        .map(|v| v["headerId"].as_u64().unwrap())
-        .collect();
-    assert!(ids.windows(2).all(|w| w[1] == w[0] + 1), "{ids:?}");
-    assert!(messages.iter().all(|m| !m.retain));
-    let span_s =
-        (messages.last().unwrap().received_unix_ns - messages[0].received_unix_ns) as f64 * 1e-9;
-    let rate = (messages.len() - 1) as f64 / span_s;
-    assert!(
-        (8.0..=11.0).contains(&rate),
-        "{rate} messages/s for rate_hz = 10"
-    );
+    let values = valid_visualizations(&messages);
 
     // Each initialized position is exactly that of the UDP telegram of its
     // estimate (the one whose time is the message's, to the millisecond).
@@ -456,13 +462,64 @@ fn a_wrong_password_is_reported_and_retried_not_fatal() {
     );
 }
 
+/// Vehicle `i` of the load: a client of its own to the broker on `port`,
+/// publishing its visualization at `hz` (as fast as it can when `None`)
+/// for `secs`; returns how many it published.
+async fn vehicle(i: usize, port: u16, hz: Option<f64>, secs: f64) -> u64 {
+    use rumqttc::{AsyncClient, MqttOptions, QoS};
+    use trackfuse_protocol::vda5050::{Identity, MapTransform, Version, Visualizer};
+    let mut o = MqttOptions::new(format!("load-{i}"), "127.0.0.1", port);
+    o.set_keep_alive(Duration::from_secs(5));
+    let (client, mut ev) = AsyncClient::new(o, 64);
+    let driver = tokio::spawn(async move { while ev.poll().await.is_ok() {} });
+    let id = Identity {
+        interface_name: "uagv".into(),
+        manufacturer: "load".into(),
+        serial_number: format!("agv-{i:02}"),
+        version: Version::V2_1,
+    };
+    let topic = id.topic("visualization");
+    let mut viz = Visualizer::new(id, "m".into(), MapTransform::default());
+    let state = trackfuse_core::fused::FusedState {
+        t: trackfuse_core::time::Timestamp(unix_ns() as i64),
+        mode: Mode::Tracker,
+        position: nalgebra::Vector3::new(1.0, 2.0, 0.0),
+        velocity: nalgebra::Vector3::new(1.0, 0.0, 0.0),
+        sigma: nalgebra::Vector3::repeat(1e-4),
+        c_b_n: nalgebra::Matrix3::identity(),
+        since_fix_ns: Some(0),
+        reacquired_jump_m: None,
+    };
+    let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(secs);
+    let mut n = 0u64;
+    let mut tick = hz.map(|hz| tokio::time::interval(Duration::from_secs_f64(1.0 / hz)));
+    while tokio::time::Instant::now() < deadline {
+        if let Some(t) = tick.as_mut() {
+            t.tick().await;
+        }
+        if client
+            .publish(
+                topic.as_str(),
+                QoS::AtMostOnce,
+                false,
+                viz.visualization(&state),
+            )
+            .await
+            .is_ok()
+        {
+            n += 1;
+        }
+    }
+    let _ = client.disconnect().await;
+    let _ = tokio::time::timeout(Duration::from_secs(1), driver).await;
+    n
+}
+
 /// 50 vehicles, one process, one client each, against one broker: first
 /// at the nominal 10 Hz each, then as fast as they can for 3 s; what the
 /// broker delivered to one subscriber of everything, and its CPU.
 #[test]
 fn one_broker_takes_fifty_vehicles() {
-    use rumqttc::{AsyncClient, MqttOptions, QoS};
-    use trackfuse_protocol::vda5050::{Identity, MapTransform, Version, Visualizer};
     let _one_at_a_time = support::daemon::exclusive();
     let dir = support::scratch("mqtt-load");
     let broker = Mosquitto::start(&dir, "allow_anonymous true\nmax_queued_messages 100000");
@@ -480,54 +537,7 @@ fn one_broker_takes_fifty_vehicles() {
         let sent = runtime.block_on(async move {
             let mut tasks = Vec::new();
             for i in 0..50 {
-                tasks.push(tokio::spawn(async move {
-                    let mut o = MqttOptions::new(format!("load-{i}"), "127.0.0.1", port);
-                    o.set_keep_alive(Duration::from_secs(5));
-                    let (client, mut ev) = AsyncClient::new(o, 64);
-                    let driver = tokio::spawn(async move { while ev.poll().await.is_ok() {} });
-                    let id = Identity {
-                        interface_name: "uagv".into(),
-                        manufacturer: "load".into(),
-                        serial_number: format!("agv-{i:02}"),
-                        version: Version::V2_1,
-                    };
-                    let topic = id.topic("visualization");
-                    let mut viz = Visualizer::new(id, "m".into(), MapTransform::default());
-                    let state = trackfuse_core::fused::FusedState {
-                        t: trackfuse_core::time::Timestamp(unix_ns() as i64),
-                        mode: Mode::Tracker,
-                        position: nalgebra::Vector3::new(1.0, 2.0, 0.0),
-                        velocity: nalgebra::Vector3::new(1.0, 0.0, 0.0),
-                        sigma: nalgebra::Vector3::repeat(1e-4),
-                        c_b_n: nalgebra::Matrix3::identity(),
-                        since_fix_ns: Some(0),
-                        reacquired_jump_m: None,
-                    };
-                    let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(secs);
-                    let mut n = 0u64;
-                    let mut tick =
-                        hz.map(|hz| tokio::time::interval(Duration::from_secs_f64(1.0 / hz)));
-                    while tokio::time::Instant::now() < deadline {
-                        if let Some(t) = tick.as_mut() {
-                            t.tick().await;
-                        }
-                        if client
-                            .publish(
-                                topic.as_str(),
-                                QoS::AtMostOnce,
-                                false,
-                                viz.visualization(&state),
-                            )
-                            .await
-                            .is_ok()
-                        {
-                            n += 1;
-                        }
-                    }
-                    let _ = client.disconnect().await;
-                    let _ = tokio::time::timeout(Duration::from_secs(1), driver).await;
-                    n
-                }));
+                tasks.push(tokio::spawn(vehicle(i, port, hz, secs)));
             }
             let mut total = 0;
             for t in tasks {

@@ -930,6 +930,10 @@ fn fix_times(path: &Path) -> Vec<i64> {
 }
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one recorded daemon run, then its replay compared telegram by telegram: the run's telegrams, the recording's files and the comparison's tallies all feed the asserts at the end"
+)]
 fn a_recording_replays_to_the_telegrams_sent() {
     let _one_at_a_time = support::daemon::exclusive();
     let mut s = scenario(9.0);

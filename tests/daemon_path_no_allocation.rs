@@ -16,7 +16,7 @@ mod support;
 use std::net::SocketAddr;
 
 use trackfuse::config::OutputConfig;
-use trackfuse::sim::scenario::Scenario;
+use trackfuse::sim::scenario::{Scenario, Simulation};
 use trackfuse_core::clock::ClockMap;
 use trackfuse_core::engine::Engine;
 use trackfuse_core::rewind::RewindingEngine;
@@ -35,13 +35,9 @@ use trackfuse_protocol::tracker_text::{TrackerTextDecoder, encode_tracker_line};
 /// varying delay, as the daemon sees arrivals.
 const OFFSET_NS: i64 = 1_765_530_000_000_000_000;
 
-#[test]
-fn the_daemon_per_sample_path_allocates_nothing() {
-    // One test in this binary, so no other thread allocates meanwhile.
-    let s = Scenario::by_name("demo", 2).unwrap();
-    let sim = s.run();
+/// The AHRS and tracker lines the simulated devices would write for `sim`.
+fn device_lines(sim: &Simulation) -> (Vec<Vec<u8>>, Vec<Vec<u8>>) {
     let mut buf = [0u8; MAX_LINE_LEN + 1];
-    // The device streams, encoded up front (that is the devices' work).
     let ahrs_lines: Vec<Vec<u8>> = sim
         .ahrs
         .iter()
@@ -58,6 +54,38 @@ fn the_daemon_per_sample_path_allocates_nothing() {
             buf[..n].to_vec()
         })
         .collect();
+    (ahrs_lines, tracker_lines)
+}
+
+/// Eight subscribers on 127.0.0.1 at `t0`, each through the cookie
+/// handshake of `table`.
+fn subscribe_eight(table: &mut SubscriptionTable, t0: Timestamp) {
+    for i in 0..8u16 {
+        let src: SocketAddr = format!("127.0.0.1:{}", 41000 + i).parse().unwrap();
+        let mut req = [0u8; DATAGRAM_LEN];
+        SubscriptionRequest {
+            op: Op::Subscribe,
+            cookie: Cookie::ZERO,
+        }
+        .encode(&mut req);
+        let reply = table.on_datagram(t0, src, &req).datagram.unwrap();
+        let cookie = Cookie(reply[8..24].try_into().unwrap());
+        SubscriptionRequest {
+            op: Op::Subscribe,
+            cookie,
+        }
+        .encode(&mut req);
+        table.on_datagram(t0, src, &req);
+    }
+}
+
+#[test]
+fn the_daemon_per_sample_path_allocates_nothing() {
+    // One test in this binary, so no other thread allocates meanwhile.
+    let s = Scenario::by_name("demo", 2).unwrap();
+    let sim = s.run();
+    // The device streams, encoded up front (that is the devices' work).
+    let (ahrs_lines, tracker_lines) = device_lines(&sim);
 
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -143,24 +171,7 @@ fn the_daemon_per_sample_path_allocates_nothing() {
 
     runtime.block_on(async {
         // Eight subscribers (cookie handshake through the real table).
-        let t0 = Timestamp(OFFSET_NS);
-        for i in 0..8u16 {
-            let src: SocketAddr = format!("127.0.0.1:{}", 41000 + i).parse().unwrap();
-            let mut req = [0u8; DATAGRAM_LEN];
-            SubscriptionRequest {
-                op: Op::Subscribe,
-                cookie: Cookie::ZERO,
-            }
-            .encode(&mut req);
-            let reply = table.on_datagram(t0, src, &req).datagram.unwrap();
-            let cookie = Cookie(reply[8..24].try_into().unwrap());
-            SubscriptionRequest {
-                op: Op::Subscribe,
-                cookie,
-            }
-            .encode(&mut req);
-            table.on_datagram(t0, src, &req);
-        }
+        subscribe_eight(&mut table, Timestamp(OFFSET_NS));
         assert_eq!(table.subscribers(), 8);
         let mut ti = 0;
         for k in 0..2000 {

@@ -59,11 +59,37 @@ struct Outcome {
     status_line: String,
 }
 
-fn run(name: &str, ahrs: AhrsProtocol, mounting: Mounting, tracker: TrackerProtocol) -> Outcome {
-    let _one_at_a_time = support::daemon::exclusive();
-    let dir = support::scratch(&format!("protocols-{name}"));
+impl Outcome {
+    /// The one-line summary of a protocol's run, with its `in_view`
+    /// mode-1 telegrams.
+    fn print(&self, name: &str, in_view: usize) {
+        println!(
+            "{name}: {} in-view mode-1 telegrams, error median {:.1} um, max {:.1} um; \
+             mode 2 {:.1} ms after the `lost` was written, {:.1} ms after the last fix before the silence \
+             (the stream stalled {:.1} / {:.1} ms meanwhile); \
+             dead reckoning worst {:.2} mm; mode 1 again {:.1} / {:.1} ms after the first fix written after each \
+             (stalled {:.1} / {:.1} ms)\n  {}",
+            in_view,
+            self.in_view_median_um,
+            self.in_view_max_um,
+            self.to_dead_reckoning[0].after_write_ms,
+            self.to_dead_reckoning[1].after_write_ms,
+            self.to_dead_reckoning[0].stalled_ms,
+            self.to_dead_reckoning[1].stalled_ms,
+            self.dead_reckoning_max_mm,
+            self.back_to_tracker[0].after_write_ms,
+            self.back_to_tracker[1].after_write_ms,
+            self.back_to_tracker[0].stalled_ms,
+            self.back_to_tracker[1].stalled_ms,
+            self.status_line
+        );
+    }
+}
+
+/// The visible scenario with a reported and an unreported break, run until
+/// a device clock's drift estimate has settled when the AHRS has one.
+fn scenario_with_breaks(device_clock: bool) -> Scenario {
     let mut scenario = Scenario::by_name("visible", 31).unwrap();
-    let device_clock = matches!(ahrs, AhrsProtocol::XsensMtData2 | AhrsProtocol::VectorNav);
     scenario.duration_s = if device_clock { SETTLED_BY_S } else { END_S } + 0.5;
     scenario.occlusions = vec![
         Occlusion {
@@ -77,6 +103,74 @@ fn run(name: &str, ahrs: AhrsProtocol, mounting: Mounting, tracker: TrackerProto
             kind: OcclusionKind::Silent,
         },
     ];
+    scenario
+}
+
+/// The changes of mode at each of the `occlusions` in `telegrams`, timed
+/// from the simulated tracker's writes (`sent`; AHRS samples `period_ns`
+/// apart): into dead reckoning and back to the tracker.
+fn mode_switches(
+    telegrams: &[Received],
+    index: &SampleIndex,
+    sent: &[SentReport],
+    period_ns: f64,
+    occlusions: [(f64, f64); 2],
+) -> ([Switch; 2], [Switch; 2]) {
+    let device_t = |r: &Received| index.at(r.telegram.time_unix_ns).map(|p| p.device_t_s);
+    // The daemon's stamps and the simulator's write times are both UNIX ns.
+    // A daemon this shared machine stops for tens of ms learns of a
+    // break, or of the beam back, that much later (and rightly sends what
+    // it fused before in the old mode); its stream then has a gap as long,
+    // which is allowed for: the longest gap between receptions from the
+    // write to the telegram in the new mode, beyond two AHRS periods.
+    let stall_ms = |from_unix_ns: i64, until: &Received| {
+        let from = u64::try_from(from_unix_ns).unwrap_or(0);
+        let mut received: Vec<u64> = telegrams
+            .iter()
+            .map(|r| r.received_unix_ns)
+            .filter(|&t| t <= until.received_unix_ns)
+            .collect();
+        received.sort_unstable();
+        let gap = received
+            .windows(2)
+            .filter(|w| w[1] >= from)
+            .map(|w| (w[1] - w[0]) as f64)
+            .fold(0.0, f64::max);
+        (gap - 2.0 * period_ns).max(0.0) * 1e-6
+    };
+    let first_from = |device_s: f64, mode: Mode| {
+        telegrams
+            .iter()
+            .find(|r| r.telegram.mode == mode && device_t(r).is_some_and(|t| t >= device_s))
+    };
+    let stamp = |r: &Received| i64::try_from(r.telegram.time_unix_ns).unwrap_or(i64::MAX);
+    // Into dead reckoning: from the write of what started it, the `lost`
+    // or the last fix before the silence.
+    let switch = |written: Option<&SentReport>, first: Option<&Received>| match (written, first) {
+        (Some(w), Some(r)) => Switch {
+            after_write_ms: (stamp(r) - w.written_unix_ns) as f64 * 1e-6,
+            stalled_ms: stall_ms(w.written_unix_ns, r),
+        },
+        _ => Switch::NEVER,
+    };
+    let to_dr = occlusions.map(|(s, _)| {
+        let dr = first_from(s, Mode::DeadReckoning);
+        let written = dr.and_then(|r| sent.iter().rev().find(|w| w.written_unix_ns <= stamp(r)));
+        switch(written, dr)
+    });
+    // Back to the tracker: from the write of the first fix after it.
+    let back = occlusions.map(|(_, e)| {
+        let fix = sent.iter().find(|w| !w.lost && w.device_t_s >= e);
+        switch(fix, first_from(e, Mode::Tracker))
+    });
+    (to_dr, back)
+}
+
+fn run(name: &str, ahrs: AhrsProtocol, mounting: Mounting, tracker: TrackerProtocol) -> Outcome {
+    let _one_at_a_time = support::daemon::exclusive();
+    let dir = support::scratch(&format!("protocols-{name}"));
+    let device_clock = matches!(ahrs, AhrsProtocol::XsensMtData2 | AhrsProtocol::VectorNav);
+    let scenario = scenario_with_breaks(device_clock);
     let devices = SimulatedDevices::start(
         scenario.clone(),
         DeviceOptions {
@@ -125,54 +219,14 @@ fn run(name: &str, ahrs: AhrsProtocol, mounting: Mounting, tracker: TrackerProto
             _ => {}
         }
     }
-    // The daemon's stamps and the simulator's write times are both UNIX ns.
-    // A daemon this shared machine stops for tens of ms learns of a
-    // break, or of the beam back, that much later (and rightly sends what
-    // it fused before in the old mode); its stream then has a gap as long,
-    // which is allowed for: the longest gap between receptions from the
-    // write to the telegram in the new mode, beyond two AHRS periods.
-    let sent = devices.tracker_sent();
     let period_ns = 1e9 / scenario.sensors.ahrs_rate_hz;
-    let stall_ms = |from_unix_ns: i64, until: &Received| {
-        let from = u64::try_from(from_unix_ns).unwrap_or(0);
-        let mut received: Vec<u64> = telegrams
-            .iter()
-            .map(|r| r.received_unix_ns)
-            .filter(|&t| t <= until.received_unix_ns)
-            .collect();
-        received.sort_unstable();
-        let gap = received
-            .windows(2)
-            .filter(|w| w[1] >= from)
-            .map(|w| (w[1] - w[0]) as f64)
-            .fold(0.0, f64::max);
-        (gap - 2.0 * period_ns).max(0.0) * 1e-6
-    };
-    let first_from = |device_s: f64, mode: Mode| {
-        telegrams
-            .iter()
-            .find(|r| r.telegram.mode == mode && device_t(r).is_some_and(|t| t >= device_s))
-    };
-    let stamp = |r: &Received| i64::try_from(r.telegram.time_unix_ns).unwrap_or(i64::MAX);
-    // Into dead reckoning: from the write of what started it, the `lost`
-    // or the last fix before the silence.
-    let switch = |written: Option<&SentReport>, first: Option<&Received>| match (written, first) {
-        (Some(w), Some(r)) => Switch {
-            after_write_ms: (stamp(r) - w.written_unix_ns) as f64 * 1e-6,
-            stalled_ms: stall_ms(w.written_unix_ns, r),
-        },
-        _ => Switch::NEVER,
-    };
-    let to_dr = occlusions.map(|(s, _)| {
-        let dr = first_from(s, Mode::DeadReckoning);
-        let written = dr.and_then(|r| sent.iter().rev().find(|w| w.written_unix_ns <= stamp(r)));
-        switch(written, dr)
-    });
-    // Back to the tracker: from the write of the first fix after it.
-    let back = occlusions.map(|(_, e)| {
-        let fix = sent.iter().find(|w| !w.lost && w.device_t_s >= e);
-        switch(fix, first_from(e, Mode::Tracker))
-    });
+    let (to_dr, back) = mode_switches(
+        &telegrams,
+        &index,
+        &devices.tracker_sent(),
+        period_ns,
+        occlusions,
+    );
     let newest_status = || {
         daemon
             .log()
@@ -202,26 +256,7 @@ fn run(name: &str, ahrs: AhrsProtocol, mounting: Mounting, tracker: TrackerProto
         back_to_tracker: back,
         status_line,
     };
-    println!(
-        "{name}: {} in-view mode-1 telegrams, error median {:.1} um, max {:.1} um; \
-         mode 2 {:.1} ms after the `lost` was written, {:.1} ms after the last fix before the silence \
-         (the stream stalled {:.1} / {:.1} ms meanwhile); \
-         dead reckoning worst {:.2} mm; mode 1 again {:.1} / {:.1} ms after the first fix written after each \
-         (stalled {:.1} / {:.1} ms)\n  {}",
-        view.len(),
-        outcome.in_view_median_um,
-        outcome.in_view_max_um,
-        to_dr[0].after_write_ms,
-        to_dr[1].after_write_ms,
-        to_dr[0].stalled_ms,
-        to_dr[1].stalled_ms,
-        outcome.dead_reckoning_max_mm,
-        back[0].after_write_ms,
-        back[1].after_write_ms,
-        back[0].stalled_ms,
-        back[1].stalled_ms,
-        outcome.status_line
-    );
+    outcome.print(name, view.len());
     assert!(view.len() > 800, "{name}: {} in-view telegrams", view.len());
     outcome
 }

@@ -515,6 +515,10 @@ fn mib(kib: u64) -> f64 {
 
 #[test]
 #[ignore = "a soak of 30 minutes (TRACKFUSE_SOAK_S): cargo test --release --test daemon_soak -- --ignored --nocapture"]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one soak: the daemon and 32 subscriber threads started, the footprint sampled and reported through the run, then every stream judged against the faults that fell inside it; split, each part would need the daemon, the streams and the baseline of the parts before"
+)]
 fn daemon_soaks_under_faults_with_32_subscribers() {
     let _one_at_a_time = exclusive();
     if cfg!(debug_assertions) {

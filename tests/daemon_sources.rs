@@ -231,6 +231,10 @@ fn reception_rate_hz(run: &[&Received]) -> f64 {
 // 1. Occlusions: dead reckoning, the cap, reacquisition.
 
 #[test]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one daemon run through three occlusions, each judged in turn (into dead reckoning, the fix's age and the cap, the reacquisition) against the run's telegrams, clock and truth; split, every part would need all of them"
+)]
 fn dead_reckoning_inside_occlusions_and_invalid_after_the_cap() {
     let _one_at_a_time = support::daemon::exclusive();
     let mut scenario = Scenario::by_name("visible", 21).unwrap();
@@ -969,6 +973,73 @@ fn nearest_fix(sim: &trackfuse::sim::scenario::Simulation, t: f64) -> f64 {
         .unwrap()
 }
 
+/// The telegrams `after` the AHRS came back are without the stale flag
+/// (but for a stall of the simulator's AHRS thread) and, from 0.8 s on, in
+/// mode 1 (or mode 2 where a fix was late).
+fn assert_back_in_mode_1(after: &[Received], clock: &DeviceClock, daemon: &Daemon) {
+    assert!(
+        after.len() > 100,
+        "{} telegrams after the gap:\n{}",
+        after.len(),
+        daemon.log().join("\n")
+    );
+    let back_at = clock.t(&after[0]);
+    let late: Vec<&Received> = after
+        .iter()
+        .filter(|r| clock.t(r) > back_at + 0.8)
+        .collect();
+    assert!(late.len() > 50);
+    // (At most a stall of the simulator's AHRS thread still stale.)
+    let late_stale = late.iter().filter(|r| r.telegram.flags.ahrs_stale).count();
+    assert!(late_stale * 10 <= late.len(), "{late_stale} stale");
+    for r in late.iter().filter(|r| !r.telegram.flags.ahrs_stale) {
+        assert!(
+            r.telegram.mode == Mode::Tracker
+                || (r.telegram.mode == Mode::DeadReckoning && r.telegram.since_fix_us > 50_000),
+            "{r:?}"
+        );
+    }
+    println!(
+        "AHRS back: first telegram without the flag at {back_at:.3} s ({:.0} ms after the pty came back)",
+        (back_at - AHRS_CLOSE_S - AHRS_CLOSED_FOR_S) * 1e3
+    );
+}
+
+/// When the simulated AHRS pty was closed, and when the last line before
+/// that was written, UNIX ns.
+fn ahrs_closed_ns(devices: &SimulatedDevices) -> (i64, i64) {
+    let closed_ns = devices
+        .applied_faults()
+        .iter()
+        .find(|f| matches!(f.fault, DeviceFault::AhrsClose { .. }))
+        .expect("the close was applied")
+        .applied_unix_ns;
+    let last_line_ns = devices
+        .played()
+        .iter()
+        .map(|p| p.written_unix_ns)
+        .filter(|&w| w <= closed_ns)
+        .max()
+        .expect("lines before the close");
+    (closed_ns, last_line_ns)
+}
+
+/// The daemon's `log` says the AHRS device was open, gone, and open again.
+fn assert_opened_gone_opened(log: &[String]) {
+    let opened: Vec<usize> = (0..log.len())
+        .filter(|&i| log[i].contains("AHRS device") && log[i].ends_with(" open"))
+        .collect();
+    let gone: Vec<usize> = (0..log.len())
+        .filter(|&i| log[i].contains("AHRS device") && log[i].contains(" gone "))
+        .collect();
+    for &i in opened.iter().chain(&gone) {
+        println!("  {}", log[i]);
+    }
+    assert_eq!(opened.len(), 2, "{}", log.join("\n"));
+    assert_eq!(gone.len(), 1, "{}", log.join("\n"));
+    assert!(opened[0] < gone[0] && gone[0] < opened[1]);
+}
+
 #[test]
 fn ahrs_gone_keeps_the_stream_on_the_timer_with_raw_fixes() {
     let _one_at_a_time = support::daemon::exclusive();
@@ -1026,21 +1097,7 @@ fn ahrs_gone_keeps_the_stream_on_the_timer_with_raw_fixes() {
     // within 50 ms of the pty's real closing (the simulator's thread may
     // wake late for it on a loaded machine), or of the silence rule if the
     // last line before it was written more than 100 ms earlier.
-    let closed_ns = bench
-        .devices
-        .applied_faults()
-        .iter()
-        .find(|f| matches!(f.fault, DeviceFault::AhrsClose { .. }))
-        .expect("the close was applied")
-        .applied_unix_ns;
-    let last_line_ns = bench
-        .devices
-        .played()
-        .iter()
-        .map(|p| p.written_unix_ns)
-        .filter(|&w| w <= closed_ns)
-        .max()
-        .expect("lines before the close");
+    let (closed_ns, last_line_ns) = ahrs_closed_ns(&bench.devices);
     let takeover_ns = stale[0].received_unix_ns as i64;
     let due_ns = closed_ns.min(last_line_ns + 100_000_000) + 50_000_000;
     println!(
@@ -1093,46 +1150,8 @@ fn ahrs_gone_keeps_the_stream_on_the_timer_with_raw_fixes() {
     );
     // The AHRS back: telegrams without the flag, in mode 1 by the end
     // (the accuracy just after the gap is the next test's subject).
-    let after = &telegrams[gap.end..];
-    assert!(
-        after.len() > 100,
-        "{} telegrams after the gap:\n{}",
-        after.len(),
-        daemon.log().join("\n")
-    );
-    let back_at = clock.t(&after[0]);
-    let late: Vec<&Received> = after
-        .iter()
-        .filter(|r| clock.t(r) > back_at + 0.8)
-        .collect();
-    assert!(late.len() > 50);
-    // (At most a stall of the simulator's AHRS thread still stale.)
-    let late_stale = late.iter().filter(|r| r.telegram.flags.ahrs_stale).count();
-    assert!(late_stale * 10 <= late.len(), "{late_stale} stale");
-    for r in late.iter().filter(|r| !r.telegram.flags.ahrs_stale) {
-        assert!(
-            r.telegram.mode == Mode::Tracker
-                || (r.telegram.mode == Mode::DeadReckoning && r.telegram.since_fix_us > 50_000),
-            "{r:?}"
-        );
-    }
-    println!(
-        "AHRS back: first telegram without the flag at {back_at:.3} s ({:.0} ms after the pty came back)",
-        (back_at - AHRS_CLOSE_S - AHRS_CLOSED_FOR_S) * 1e3
-    );
-    let log = daemon.log();
-    let opened: Vec<usize> = (0..log.len())
-        .filter(|&i| log[i].contains("AHRS device") && log[i].ends_with(" open"))
-        .collect();
-    let gone: Vec<usize> = (0..log.len())
-        .filter(|&i| log[i].contains("AHRS device") && log[i].contains(" gone "))
-        .collect();
-    for &i in opened.iter().chain(&gone) {
-        println!("  {}", log[i]);
-    }
-    assert_eq!(opened.len(), 2, "{}", log.join("\n"));
-    assert_eq!(gone.len(), 1, "{}", log.join("\n"));
-    assert!(opened[0] < gone[0] && gone[0] < opened[1]);
+    assert_back_in_mode_1(&telegrams[gap.end..], &clock, &daemon);
+    assert_opened_gone_opened(&daemon.log());
     stop(daemon);
 }
 

@@ -18,7 +18,7 @@ use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use nalgebra::{Quaternion, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use support::daemon::{Daemon, assert_sane, collect, config_for, loopback_listen};
 use trackfuse::client::Received;
 use trackfuse::sim::scenario::Scenario;
@@ -160,6 +160,19 @@ fn absent_config(dir: &Path, listen: SocketAddr, rate_hz: &str) -> String {
     )
 }
 
+/// The `WATCHDOG=1` messages from the `from`th on, received at `after`
+/// or later: their times.
+fn watchdog_pings(manager: &Manager, from: usize, after: Instant) -> Vec<Instant> {
+    manager
+        .messages()
+        .into_iter()
+        .skip(from)
+        .filter(|(_, m)| m == "WATCHDOG=1\n")
+        .map(|(t, _)| t)
+        .filter(|t| *t >= after)
+        .collect()
+}
+
 #[test]
 fn without_sensors_it_notifies_pings_the_watchdog_and_reloads_the_rate() {
     let _one_at_a_time = support::daemon::exclusive();
@@ -186,14 +199,7 @@ fn without_sensors_it_notifies_pings_the_watchdog_and_reloads_the_rate() {
     let (_, _) = manager.wait_for("STATUS=mode=", ready_i + 1, Duration::from_secs(3));
 
     // The watchdog, fed by the fusion loop with nothing to fuse.
-    let pings: Vec<Instant> = manager
-        .messages()
-        .into_iter()
-        .skip(ready_i)
-        .filter(|(_, m)| m == "WATCHDOG=1\n")
-        .map(|(t, _)| t)
-        .filter(|t| *t >= ready_at)
-        .collect();
+    let pings = watchdog_pings(&manager, ready_i, ready_at);
     let intervals: Vec<f64> = pings
         .windows(2)
         .map(|w| (w[1] - w[0]).as_secs_f64() * 1e3)
@@ -296,6 +302,23 @@ fn turn(a: &Received, b: &Received) -> UnitQuaternion<f64> {
     q(b) * q(a).inverse()
 }
 
+/// The config line of the alignment `c`.
+fn c_g_n_line(c: &Matrix3<f64>) -> String {
+    let row = |i: usize| format!("[{:?}, {:?}, {:?}]", c[(i, 0)], c[(i, 1)], c[(i, 2)]);
+    format!("c_g_n = [{}, {}, {}]", row(0), row(1), row(2))
+}
+
+/// The distance between each two successive telegrams' positions, mm.
+fn position_steps_mm(telegrams: &[Received]) -> Vec<f64> {
+    telegrams
+        .windows(2)
+        .map(|w| {
+            let (a, b) = (w[0].telegram.position_m, w[1].telegram.position_m);
+            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt() * 1e3
+        })
+        .collect()
+}
+
 #[test]
 fn a_reloaded_alignment_turns_the_attitude_and_keeps_the_stream() {
     let _one_at_a_time = support::daemon::exclusive();
@@ -323,14 +346,12 @@ fn a_reloaded_alignment_turns_the_attitude_and_keeps_the_stream() {
     // C_g^n turned by 2 degrees about n's vertical.
     let angle = 2.0f64.to_radians();
     let r = Rotation3::from_axis_angle(&Vector3::z_axis(), angle).into_inner();
-    let c = r * scenario.c_g_n;
-    let row = |i: usize| format!("[{:?}, {:?}, {:?}]", c[(i, 0)], c[(i, 1)], c[(i, 2)]);
     let old_line = config
         .lines()
         .find(|l| l.starts_with("c_g_n = "))
         .unwrap()
         .to_string();
-    let new_line = format!("c_g_n = [{}, {}, {}]", row(0), row(1), row(2));
+    let new_line = c_g_n_line(&(r * scenario.c_g_n));
     std::fs::write(&daemon.config_path, config.replace(&old_line, &new_line)).unwrap();
     hangup(&daemon);
     let after = collect(&mut sub, Duration::from_millis(1500));
@@ -395,13 +416,7 @@ fn a_reloaded_alignment_turns_the_attitude_and_keeps_the_stream() {
     // The reflector stays where the tracker sees it: the lever arm turned
     // with the alignment would have moved it by |(R - I) lever| (about
     // 10 mm here) had the engine not re-anchored its position.
-    let step_mm: Vec<f64> = window
-        .windows(2)
-        .map(|w| {
-            let (a, b) = (w[0].telegram.position_m, w[1].telegram.position_m);
-            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt() * 1e3
-        })
-        .collect();
+    let step_mm = position_steps_mm(window);
     let max_step_mm = step_mm.iter().copied().fold(0.0, f64::max);
     println!(
         "alignment reload over {} mode-1 telegrams: attitude turned by {:.4} deg at one step ({off:.4} deg from the 2 deg turn; other steps at most {others:.4} deg); position step at the reload {:.3} mm, largest {max_step_mm:.3} mm; longest silence {gap:.1} ms (at telegram {gap_at}, the reload at {k})",

@@ -30,7 +30,7 @@ use std::time::{Duration, Instant};
 use support::daemon::{Daemon, assert_sane, collect, free_udp_port};
 use trackfuse::client::Received;
 use trackfuse::sim::devices::{DeviceFault, DeviceOptions, ScheduledFault, SimulatedDevices};
-use trackfuse::sim::player::{CapturePlayer, PlayerOptions};
+use trackfuse::sim::player::{CapturePlayer, PlayerOptions, PlayerStats};
 use trackfuse::sim::scenario::Scenario;
 use trackfuse_core::fused::Mode;
 use trackfuse_protocol::device::{AhrsProtocol, TrackerProtocol};
@@ -358,6 +358,27 @@ struct Tolerance {
     mode_2_max_m: f64,
 }
 
+impl Tolerance {
+    /// The bounds for a session recorded from `ahrs`.
+    fn of(ahrs: AhrsProtocol) -> Self {
+        if ahrs == AhrsProtocol::WitMotion {
+            Tolerance {
+                matched: 0.90,
+                mode_1_p95_m: 0.5e-3,
+                mode_1_max_m: 2e-3,
+                mode_2_max_m: 5e-3,
+            }
+        } else {
+            Tolerance {
+                matched: 0.95,
+                mode_1_p95_m: 0.35e-3,
+                mode_1_max_m: 1e-3,
+                mode_2_max_m: 5e-3,
+            }
+        }
+    }
+}
+
 /// The live replay of one session, compared with its OUT.csv.
 #[derive(Debug, Default)]
 struct LiveComparison {
@@ -414,6 +435,45 @@ fn compare(telegrams: &[Received], offset_ns: i64, out: &[OutRow]) -> LiveCompar
     c
 }
 
+/// How far the live clock mapping put each sample of session `name` from
+/// where the recording's did, s (the player's timing and the mapping's
+/// convergence): what the position differences of the live replay come
+/// from. The daemon recording into `rec` decoded the bytes played from the
+/// session's `dir` (`stats`, the capture's time `offset` ns from UNIX time)
+/// as when recording: the same samples in the same order, short only of
+/// what the player could not write.
+fn live_sample_shifts(
+    name: &str,
+    dir: &Path,
+    rec: &Path,
+    stats: &PlayerStats,
+    offset: i64,
+) -> Vec<f64> {
+    let recorded = rows(&std::fs::read_to_string(dir.join("A.csv")).unwrap());
+    let replayed =
+        rows(&std::fs::read_to_string(support::recording_session(rec).join("A.csv")).unwrap());
+    assert!(stats.ahrs_records_dropped <= 5, "{name}: {stats:?}");
+    let mut pairs = Vec::with_capacity(replayed.len());
+    let mut next = 0;
+    for (i, b) in replayed.iter().enumerate() {
+        let Some(j) = recorded[next..].iter().position(|a| a[1..] == b[1..]) else {
+            panic!("{name}: live sample {i} {b:?} is not in the recording");
+        };
+        pairs.push((&recorded[next + j], b));
+        next += j + 1;
+    }
+    let missing = recorded.len() - replayed.len();
+    assert!(
+        missing as u64 <= 4 * stats.ahrs_records_dropped,
+        "{name}: {missing} samples missing live, {stats:?}"
+    );
+    let stamp = |r: &Vec<String>| trackfuse_core::time::parse_seconds(&r[0]).unwrap().0;
+    pairs
+        .iter()
+        .map(|(a, b)| ((stamp(b) - offset - stamp(a)) as f64 * 1e-9).abs())
+        .collect()
+}
+
 #[test]
 fn sessions_replay_live_through_the_daemon() {
     let _one_at_a_time = support::daemon::exclusive();
@@ -458,44 +518,7 @@ fn sessions_replay_live_through_the_daemon() {
         // player could not write (after a recorded reopen, the first
         // reads when the live daemon opened the device a little later
         // than the recording's did).
-        let recorded = rows(&std::fs::read_to_string(dir.join("A.csv")).unwrap());
-        let replayed = rows(
-            &std::fs::read_to_string(
-                support::recording_session(&scratch.join("rec")).join("A.csv"),
-            )
-            .unwrap(),
-        );
-        assert!(
-            stats.ahrs_records_dropped <= 5,
-            "{}: {stats:?}",
-            session.name
-        );
-        let mut pairs = Vec::with_capacity(replayed.len());
-        let mut next = 0;
-        for (i, b) in replayed.iter().enumerate() {
-            let Some(j) = recorded[next..].iter().position(|a| a[1..] == b[1..]) else {
-                panic!(
-                    "{}: live sample {i} {b:?} is not in the recording",
-                    session.name
-                );
-            };
-            pairs.push((&recorded[next + j], b));
-            next += j + 1;
-        }
-        let missing = recorded.len() - replayed.len();
-        assert!(
-            missing as u64 <= 4 * stats.ahrs_records_dropped,
-            "{}: {missing} samples missing live, {stats:?}",
-            session.name
-        );
-        // How far the live clock mapping put each sample from where the
-        // recording's did (the player's timing and the mapping's
-        // convergence): what the position differences below come from.
-        let stamp = |r: &Vec<String>| trackfuse_core::time::parse_seconds(&r[0]).unwrap().0;
-        let shifts: Vec<f64> = pairs
-            .iter()
-            .map(|(a, b)| ((stamp(b) - offset - stamp(a)) as f64 * 1e-9).abs())
-            .collect();
+        let shifts = live_sample_shifts(session.name, &dir, &scratch.join("rec"), &stats, offset);
 
         let out = read_out(&std::fs::read_to_string(dir.join("expected/OUT.csv")).unwrap());
         let c = compare(&telegrams, offset, &out);
@@ -543,21 +566,7 @@ fn sessions_replay_live_through_the_daemon() {
         // its first 1.3 s, until its rate is known (then its sample count
         // is its clock, `core::clock::ArrivalStamper`): somewhat wider
         // bounds.
-        let t = if session.ahrs == AhrsProtocol::WitMotion {
-            Tolerance {
-                matched: 0.90,
-                mode_1_p95_m: 0.5e-3,
-                mode_1_max_m: 2e-3,
-                mode_2_max_m: 5e-3,
-            }
-        } else {
-            Tolerance {
-                matched: 0.95,
-                mode_1_p95_m: 0.35e-3,
-                mode_1_max_m: 1e-3,
-                mode_2_max_m: 5e-3,
-            }
-        };
+        let t = Tolerance::of(session.ahrs);
         assert!(
             c.matched as f64 >= t.matched * out.len() as f64,
             "{}: {} of {} rows matched",

@@ -13,7 +13,7 @@ use support::scratch;
 
 use trackfuse::config::SimulatorConfig;
 use trackfuse::sim::devices::{DeviceFault, DeviceOptions, ScheduledFault, SimulatedDevices};
-use trackfuse::sim::scenario::{Occlusion, OcclusionKind, Scenario};
+use trackfuse::sim::scenario::{Occlusion, OcclusionKind, Scenario, Simulation};
 use trackfuse_core::samples::{AhrsSample, TrackerReport};
 use trackfuse_protocol::ahrs_text::AhrsTextDecoder;
 use trackfuse_protocol::line::TextCounters;
@@ -194,47 +194,10 @@ fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
     LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-#[test]
-fn the_devices_play_the_simulation_in_real_time() {
-    let _one_at_a_time = one_at_a_time();
-    // Times are measured from `t0`, taken just after `start` returns: the
-    // devices' own start is a little earlier (more on a stalled machine).
-    let dir = scratch("realtime");
-    let link = dir.join("ahrs");
-    let mut scenario = short("visible", 3.0);
-    scenario.occlusions = vec![
-        Occlusion {
-            start_s: 1.0,
-            end_s: 1.4,
-            kind: OcclusionKind::Lost,
-        },
-        Occlusion {
-            start_s: 2.0,
-            end_s: 2.4,
-            kind: OcclusionKind::Silent,
-        },
-    ];
-    let dev = SimulatedDevices::start(
-        scenario,
-        DeviceOptions {
-            ahrs_link: Some(link.clone()),
-            ..once(Vec::new())
-        },
-    )
-    .unwrap();
-    let t0 = Instant::now();
-    assert_eq!(dev.ahrs_path(), link);
-    assert_eq!(std::fs::read_link(&link).unwrap(), dev.slave_path());
-    assert!(dev.slave_path().starts_with("/dev/pts"));
-    let until = t0 + Duration::from_secs_f64(3.3);
-    let addr = dev.tracker_addr();
-    let tracker = std::thread::spawn(move || capture_tracker(&mut connect(addr), until));
-    let ahrs = capture_ahrs(&link, until);
-    let tracker = tracker.join().unwrap();
-    let sim = dev.simulation();
-
-    // AHRS: every line decodes, to a sample of the simulation, with no gap
-    // after the first one read.
+/// The AHRS lines read from `t0` on: every one decodes, to a sample of
+/// the simulation, with no gap after the first one read, at the rate and
+/// on the schedule of its device time. Returns the samples' indices.
+fn assert_ahrs_in_real_time(ahrs: &AhrsCapture, sim: &Simulation, t0: Instant) -> Vec<usize> {
     assert_eq!(ahrs.end, End::Deadline);
     assert_eq!(ahrs.counters.errors(), 0, "{:?}", ahrs.counters);
     assert!(ahrs.samples.len() >= 550, "{} samples", ahrs.samples.len());
@@ -280,35 +243,13 @@ fn the_devices_play_the_simulation_in_real_time() {
         "AHRS arrival after its device time: min {min:.3} p50 {p50:.3} p90 {p90:.3} p99 {p99:.3} max {max:.3} ms"
     );
     assert!(min > -2.0 && p50 < 3.0 && max < 1000.0, "{min} {p50} {max}");
+    idx
+}
 
-    // What the device says it wrote: every sample read, at its schedule.
-    let played = dev.played();
-    assert!(played.len() >= ahrs.samples.len());
-    let played_idx: Vec<usize> = played.iter().map(|p| p.index).collect();
-    assert!(idx.iter().all(|i| played_idx.binary_search(i).is_ok()));
-    assert!(
-        played
-            .windows(2)
-            .all(|w| w[1].written_unix_ns > w[0].written_unix_ns)
-    );
-    let mut offsets: Vec<f64> = played
-        .iter()
-        .map(|p| (p.written_unix_ns as f64 * 1e-9 - p.device_t_s) * 1e3)
-        .collect();
-    let base = percentile(&mut offsets, 0.0);
-    let mut spread: Vec<f64> = offsets.iter().map(|o| o - base).collect();
-    let (w50, w90, w99, wmax) = (
-        percentile(&mut spread, 0.5),
-        percentile(&mut spread, 0.9),
-        percentile(&mut spread, 0.99),
-        percentile(&mut spread, 1.0),
-    );
-    eprintln!(
-        "AHRS write time minus device time, above its minimum: p50 {w50:.3} p90 {w90:.3} p99 {w99:.3} max {wmax:.3} ms"
-    );
-    assert!(w50 < 3.0 && wmax < 1000.0, "{w50} {wmax}");
-
-    // Tracker: every report, lost ones as lost, none in the silent window.
+/// The tracker reports read from `t0` on: every one, lost ones as lost,
+/// none in the silent window, at the rate and on the schedule of their
+/// device time.
+fn assert_tracker_in_real_time(tracker: &TrackerCapture, sim: &Simulation, t0: Instant) {
     assert_eq!(tracker.end, End::Deadline);
     assert_eq!(tracker.counters.errors(), 0, "{:?}", tracker.counters);
     let tidx: Vec<usize> = tracker
@@ -352,6 +293,77 @@ fn the_devices_play_the_simulation_in_real_time() {
     );
     eprintln!("tracker arrival after its device time: p50 {t50:.3} p90 {t90:.3} p99 {t99:.3} ms");
     assert!(t50 < 3.0 && t99 < 1000.0, "{t50} {t99}");
+}
+
+#[test]
+fn the_devices_play_the_simulation_in_real_time() {
+    let _one_at_a_time = one_at_a_time();
+    // Times are measured from `t0`, taken just after `start` returns: the
+    // devices' own start is a little earlier (more on a stalled machine).
+    let dir = scratch("realtime");
+    let link = dir.join("ahrs");
+    let mut scenario = short("visible", 3.0);
+    scenario.occlusions = vec![
+        Occlusion {
+            start_s: 1.0,
+            end_s: 1.4,
+            kind: OcclusionKind::Lost,
+        },
+        Occlusion {
+            start_s: 2.0,
+            end_s: 2.4,
+            kind: OcclusionKind::Silent,
+        },
+    ];
+    let dev = SimulatedDevices::start(
+        scenario,
+        DeviceOptions {
+            ahrs_link: Some(link.clone()),
+            ..once(Vec::new())
+        },
+    )
+    .unwrap();
+    let t0 = Instant::now();
+    assert_eq!(dev.ahrs_path(), link);
+    assert_eq!(std::fs::read_link(&link).unwrap(), dev.slave_path());
+    assert!(dev.slave_path().starts_with("/dev/pts"));
+    let until = t0 + Duration::from_secs_f64(3.3);
+    let addr = dev.tracker_addr();
+    let tracker = std::thread::spawn(move || capture_tracker(&mut connect(addr), until));
+    let ahrs = capture_ahrs(&link, until);
+    let tracker = tracker.join().unwrap();
+    let sim = dev.simulation();
+
+    let idx = assert_ahrs_in_real_time(&ahrs, sim, t0);
+
+    // What the device says it wrote: every sample read, at its schedule.
+    let played = dev.played();
+    assert!(played.len() >= ahrs.samples.len());
+    let played_idx: Vec<usize> = played.iter().map(|p| p.index).collect();
+    assert!(idx.iter().all(|i| played_idx.binary_search(i).is_ok()));
+    assert!(
+        played
+            .windows(2)
+            .all(|w| w[1].written_unix_ns > w[0].written_unix_ns)
+    );
+    let mut offsets: Vec<f64> = played
+        .iter()
+        .map(|p| (p.written_unix_ns as f64 * 1e-9 - p.device_t_s) * 1e3)
+        .collect();
+    let base = percentile(&mut offsets, 0.0);
+    let mut spread: Vec<f64> = offsets.iter().map(|o| o - base).collect();
+    let (w50, w90, w99, wmax) = (
+        percentile(&mut spread, 0.5),
+        percentile(&mut spread, 0.9),
+        percentile(&mut spread, 0.99),
+        percentile(&mut spread, 1.0),
+    );
+    eprintln!(
+        "AHRS write time minus device time, above its minimum: p50 {w50:.3} p90 {w90:.3} p99 {w99:.3} max {wmax:.3} ms"
+    );
+    assert!(w50 < 3.0 && wmax < 1000.0, "{w50} {wmax}");
+
+    assert_tracker_in_real_time(&tracker, sim, t0);
 
     let stats = dev.stats();
     assert_eq!(stats.tracker_connections_accepted, 1);

@@ -26,6 +26,20 @@ mod counting_alloc;
 #[global_allocator]
 static GLOBAL: counting_alloc::Counting = counting_alloc::Counting;
 
+/// The estimate the telegrams are made of (its mode changed as they go).
+fn standing_fix() -> FusedState {
+    FusedState {
+        t: Timestamp(0),
+        mode: Mode::Tracker,
+        position: Vector3::new(1.0, 2.0, 3.0),
+        velocity: Vector3::zeros(),
+        sigma: Vector3::repeat(1e-5),
+        c_b_n: Matrix3::identity(),
+        since_fix_ns: Some(0),
+        reacquired_jump_m: None,
+    }
+}
+
 /// Runs 50 s of 400 Hz estimates with requests every 50 ms against a
 /// table (with `key`: authenticated); returns the telegrams sent, the
 /// counters and the allocations counted on this thread.
@@ -44,16 +58,7 @@ fn exercise(key: Option<AuthKey>) -> (u64, SubscriptionCounters, u64) {
         .map(|i| SocketAddr::from(([127, 0, 0, 1 + (i / 4) as u8], 40_000 + i)))
         .collect();
     let outside = SocketAddr::from(([10, 0, 0, 1], 40_000));
-    let mut state = FusedState {
-        t: Timestamp(0),
-        mode: Mode::Tracker,
-        position: Vector3::new(1.0, 2.0, 3.0),
-        velocity: Vector3::zeros(),
-        sigma: Vector3::repeat(1e-5),
-        c_b_n: Matrix3::identity(),
-        since_fix_ns: Some(0),
-        reacquired_jump_m: None,
-    };
+    let mut state = standing_fix();
     let mut cookies = [Cookie::ZERO; 7];
     let mut numbers = [0u64; 7];
     let mut buf = [0u8; 96];

@@ -17,7 +17,8 @@ use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 use trackfuse_core::mounting::Mounting;
 use trackfuse_protocol::ahrs::{DeviceSample, DeviceTime, G0};
 use trackfuse_protocol::xsens::{
-    Coordinates, MID_MTDATA2, MtData2Items, Precision, Value, XbusFramer, XsensDecoder, data_id,
+    Coordinates, DataId, MID_MTDATA2, MtData2Items, Precision, Value, XbusFramer, XsensDecoder,
+    data_id,
 };
 
 /// One golden entry: `Name(qualifiers):` and its value lines, each
@@ -209,6 +210,34 @@ fn parse_utc(s: &str) -> [i64; 7] {
     [d[0], d[1], d[2], t[0], t[1], t[2], nanos]
 }
 
+/// Compares the reals of an item `id` with its golden entry; returns the
+/// count.
+fn compare_reals(id: DataId, reals: &[f64], entry: &Entry, at: &str) -> usize {
+    // The qualifier names the format, and ENU where the item has a local
+    // frame.
+    let q: Vec<&str> = entry.qualifier.split(',').collect();
+    assert_eq!(
+        q.last().copied(),
+        Some(precision_name(id.precision())),
+        "{at}"
+    );
+    if q.len() == 2 {
+        assert_eq!(q[0], "EastNorthUp", "{at}");
+        assert_eq!(id.coordinates(), Some(Coordinates::Enu), "{at}");
+    }
+    let keys = real_keys(id.kind());
+    assert_eq!(reals.len(), keys.len(), "{at}");
+    assert_eq!(entry.values.len(), keys.len(), "{at}");
+    let mut fields = 0;
+    for ((v, key), (gk, gv)) in reals.iter().zip(keys).zip(&entry.values) {
+        assert_eq!(gk.as_deref().unwrap_or(""), *key, "{at}");
+        let g: f64 = gv.parse().unwrap();
+        assert!(close(*v, g), "{at} {key}: {v} vs {g}");
+        fields += 1;
+    }
+    fields
+}
+
 /// Compares one frame's items with its golden block; returns the number
 /// of fields compared.
 fn compare_frame(payload: &[u8], block: &[Entry], at: &str) -> usize {
@@ -227,29 +256,7 @@ fn compare_frame(payload: &[u8], block: &[Entry], at: &str) -> usize {
         matched[i] = true;
         let at = format!("{at} {name}");
         match item.value().expect("recorded items have their sizes") {
-            Value::Reals(r) => {
-                // The qualifier names the format, and ENU where the item
-                // has a local frame.
-                let q: Vec<&str> = entry.qualifier.split(',').collect();
-                assert_eq!(
-                    q.last().copied(),
-                    Some(precision_name(item.id.precision())),
-                    "{at}"
-                );
-                if q.len() == 2 {
-                    assert_eq!(q[0], "EastNorthUp", "{at}");
-                    assert_eq!(item.id.coordinates(), Some(Coordinates::Enu), "{at}");
-                }
-                let keys = real_keys(kind);
-                assert_eq!(r.as_slice().len(), keys.len(), "{at}");
-                assert_eq!(entry.values.len(), keys.len(), "{at}");
-                for ((v, key), (gk, gv)) in r.as_slice().iter().zip(keys).zip(&entry.values) {
-                    assert_eq!(gk.as_deref().unwrap_or(""), *key, "{at}");
-                    let g: f64 = gv.parse().unwrap();
-                    assert!(close(*v, g), "{at} {key}: {v} vs {g}");
-                    fields += 1;
-                }
-            }
+            Value::Reals(r) => fields += compare_reals(item.id, r.as_slice(), entry, &at),
             Value::U16(v) => {
                 assert_eq!(
                     i64::from(v),

@@ -25,24 +25,24 @@
 //! with `try_send` (a full channel drops and counts), sockets are
 //! non-blocking, the recorder's file writes happen on its own thread.
 
-pub mod ahrs_serial;
-pub mod backoff;
-pub mod capture;
-pub mod clock;
+pub(crate) mod ahrs_serial;
+pub(crate) mod backoff;
+pub(crate) mod capture;
+pub(crate) mod clock;
 pub mod daemon;
-pub mod fusion;
+pub(crate) mod fusion;
 pub mod health;
-pub mod logging;
-pub mod mqtt;
-pub mod notify;
-pub mod publisher;
-pub mod ratelimit;
-pub mod reactor;
-pub mod recorder;
+pub(crate) mod logging;
+pub(crate) mod mqtt;
+pub(crate) mod notify;
+pub(crate) mod publisher;
+pub(crate) mod ratelimit;
+pub(crate) mod reactor;
+pub(crate) mod recorder;
 pub mod recording;
-pub mod source;
-pub mod status;
-pub mod tracker_tcp;
+pub(crate) mod source;
+pub(crate) mod status;
+pub(crate) mod tracker_tcp;
 
 use trackfuse_core::samples::{AhrsSample, TrackerReport};
 use trackfuse_core::time::Timestamp;

@@ -67,7 +67,6 @@ pub const STABLE_AFTER: Duration = Duration::from_secs(10);
 pub struct MqttHandle {
     stop: oneshot::Sender<()>,
     done: oneshot::Receiver<()>,
-    pub metrics: Arc<MqttMetrics>,
 }
 
 impl MqttHandle {
@@ -132,7 +131,7 @@ pub fn start(
     let _ = status.metrics.mqtt.set(metrics.clone());
     let shared = Arc::new(Shared {
         viz: Mutex::new(viz),
-        metrics: metrics.clone(),
+        metrics,
         disconnected: Notify::new(),
         stopping: AtomicBool::new(false),
     });
@@ -167,7 +166,6 @@ pub fn start(
     Ok(MqttHandle {
         stop: stop_tx,
         done: done_rx,
-        metrics,
     })
 }
 

@@ -92,7 +92,9 @@ impl Notifier {
         self.watchdog_usec.filter(|_| self.is_enabled())
     }
 
-    /// Messages that could not be sent so far.
+    /// Messages that could not be sent so far (the tests' view; the
+    /// daemon logs each failure).
+    #[cfg(test)]
     pub fn failed(&self) -> u64 {
         self.failed.load(Relaxed)
     }

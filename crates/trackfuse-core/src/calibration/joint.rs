@@ -185,7 +185,59 @@ struct Problem<'a> {
     nparams: usize,
 }
 
+impl<'a> Problem<'a> {
+    /// The problem over `rows` with the rows `used` so far: a parameter
+    /// block for `X` and one for each station, every station with a row used.
+    fn new(
+        rows: &'a [RowData],
+        used: &[bool],
+        tracker_var: &[f64],
+        unit_cov: &Matrix3<f64>,
+        stations: &[String],
+    ) -> Result<Self, CalibrationError> {
+        let sigma_s: Vec<Matrix3<f64>> = tracker_var.iter().map(|&v| *unit_cov * v).collect();
+        let mut block = vec![None; stations.len()];
+        let mut nparams = 3;
+        for (s, b) in block.iter_mut().enumerate() {
+            if (0..rows.len()).any(|k| used[k] && rows[k].station == s) {
+                *b = Some(nparams);
+                nparams += 3;
+            }
+        }
+        if let Some(s) = block.iter().position(Option::is_none) {
+            return Err(CalibrationError::Unobservable(format!(
+                "station {} has no usable rows",
+                stations[s]
+            )));
+        }
+        Ok(Self {
+            rows,
+            sigma_s,
+            block,
+            nparams,
+        })
+    }
+}
+
 impl Problem<'_> {
+    /// Row `k`'s residual at (x, ys) and its normalised size
+    /// `sqrt(r^T C^-1 r)`.
+    fn normalized_residual(
+        &self,
+        k: usize,
+        x: &Matrix3<f64>,
+        ys: &[Matrix3<f64>],
+        noise: Noise,
+    ) -> (Vector3<f64>, f64) {
+        let y = &ys[self.rows[k].station];
+        let r = self.residual(k, x, y);
+        let w = self
+            .covariance(k, y, noise)
+            .try_inverse()
+            .unwrap_or_else(Matrix3::zeros);
+        (r, r.dot(&(w * r)).sqrt())
+    }
+
     fn covariance(&self, k: usize, y: &Matrix3<f64>, noise: Noise) -> Matrix3<f64> {
         let row = &self.rows[k];
         let g = y * row.s;
@@ -458,6 +510,66 @@ pub fn solve_joint(
 ) -> Result<JointSolution, CalibrationError> {
     validate(session).map_err(|mut e| e.swap_remove(0))?;
     let nstations = session.stations.len();
+    let rows = row_data(session, target)?;
+    let unit_cov = frame_fit_rotation_covariance(&target.points)
+        .ok_or(CalibrationError::DegenerateRow { row: 0 })?;
+    let PointScreen {
+        tracker_var,
+        point_normalized,
+        mut used,
+        mut outliers,
+    } = screen_points(&rows, nstations, opts);
+    let limit = OutlierLimit::new(&rows, &session.stations, opts);
+    if let Some(e) = limit.exceeded(&used) {
+        return Err(e);
+    }
+    let problem = Problem::new(&rows, &used, &tracker_var, &unit_cov, &session.stations)?;
+
+    let start = closed_form_x(&rows, &used, nstations, opts)?;
+    let Fit {
+        x,
+        ys,
+        noise,
+        iterations,
+    } = fit_with_outliers(&problem, start, opts, &limit, &mut used, &mut outliers)?;
+
+    let redundancy = (3 * used.iter().filter(|&&u| u).count()).saturating_sub(problem.nparams);
+    let p = parameter_covariance(&problem, &used, &x, &ys, noise, opts)?;
+    let c_t_b_covariance = block3(&p, 0);
+    let cov_b = x * c_t_b_covariance * x.transpose();
+    let c_t_b_sigma =
+        Vector3::new(cov_b[(0, 0)], cov_b[(1, 1)], cov_b[(2, 2)]).map(|v| v.max(0.0).sqrt());
+
+    let stations = station_results(session, &problem, &used, &x, &ys, &p);
+    let residuals = row_residuals(&problem, &used, &point_normalized, &x, &ys, noise);
+    for o in &mut outliers {
+        if o.kind == OutlierKind::Attitude {
+            let (r, normalized) = problem.normalized_residual(o.row, &x, &ys, noise);
+            o.normalized = normalized;
+            o.magnitude = r.norm();
+        }
+    }
+    outliers.sort_by_key(|o| o.row);
+    Ok(JointSolution {
+        c_t_b: x,
+        c_t_b_covariance,
+        c_t_b_sigma,
+        start_c_t_b: start,
+        stations,
+        residuals,
+        outliers,
+        noise: NoiseEstimate {
+            ahrs_tilt: noise.tilt2.sqrt(),
+            ahrs_heading: noise.heading2.sqrt(),
+            tracker: tracker_var.iter().map(|v| v.sqrt()).collect(),
+            redundancy,
+        },
+        iterations,
+    })
+}
+
+/// Each row's AHRS attitude and the Kabsch fit of its three points.
+fn row_data(session: &Session, target: &TargetGeometry) -> Result<Vec<RowData>, CalibrationError> {
     let mut rows = Vec::with_capacity(session.rows.len());
     for (k, obs) in session.rows.iter().enumerate() {
         let fit = fit_frame(&target.points, &obs.points)
@@ -469,10 +581,26 @@ pub fn solve_joint(
             point_ss: fit.sum_sq,
         });
     }
-    let unit_cov = frame_fit_rotation_covariance(&target.points)
-        .ok_or(CalibrationError::DegenerateRow { row: 0 })?;
+    Ok(rows)
+}
 
-    // Tracker noise per station, robustly from the Kabsch residuals.
+/// The tracker noise per station and the rows whose points do not fit the
+/// target, before any attitude is looked at.
+struct PointScreen {
+    /// Tracker noise variance per coordinate, per station, m^2.
+    tracker_var: Vec<f64>,
+    /// Each row's normalised Kabsch residual.
+    point_normalized: Vec<f64>,
+    /// Rows not left out.
+    used: Vec<bool>,
+    /// The rows left out, all [`OutlierKind::PointFit`].
+    outliers: Vec<Outlier>,
+}
+
+/// Tracker noise per station, robustly from the Kabsch residuals (pooled
+/// over all rows for a station with fewer than 8), and the rows whose
+/// normalised point residual is above the threshold.
+fn screen_points(rows: &[RowData], nstations: usize, opts: &JointOptions) -> PointScreen {
     let mut all: Vec<f64> = rows.iter().map(|r| r.point_ss).collect();
     let pooled = median(&mut all) / MEDIAN_CHI2_3;
     let tracker_var: Vec<f64> = (0..nstations)
@@ -494,11 +622,11 @@ pub fn solve_joint(
         .iter()
         .map(|r| (r.point_ss / tracker_var[r.station]).sqrt())
         .collect();
-    let mut used: Vec<bool> = point_normalized
+    let used: Vec<bool> = point_normalized
         .iter()
         .map(|&d| d <= opts.outlier_threshold)
         .collect();
-    let mut outliers: Vec<Outlier> = (0..rows.len())
+    let outliers: Vec<Outlier> = (0..rows.len())
         .filter(|&k| !used[k])
         .map(|k| Outlier {
             row: k,
@@ -507,53 +635,78 @@ pub fn solve_joint(
             magnitude: (rows[k].point_ss / 3.0).sqrt(),
         })
         .collect();
-    let station_rows: Vec<usize> = (0..nstations)
-        .map(|s| rows.iter().filter(|r| r.station == s).count())
-        .collect();
-    let too_many = |used: &[bool]| {
-        (0..nstations).find_map(|s| {
-            let dropped = (0..rows.len())
-                .filter(|&k| rows[k].station == s && !used[k])
+    PointScreen {
+        tracker_var,
+        point_normalized,
+        used,
+        outliers,
+    }
+}
+
+/// [`JointOptions::max_outlier_fraction`] of each station's rows.
+struct OutlierLimit<'a> {
+    rows: &'a [RowData],
+    /// Station names, for the error.
+    stations: &'a [String],
+    /// Rows per station.
+    station_rows: Vec<usize>,
+    max_fraction: f64,
+}
+
+impl<'a> OutlierLimit<'a> {
+    fn new(rows: &'a [RowData], stations: &'a [String], opts: &JointOptions) -> Self {
+        let station_rows = (0..stations.len())
+            .map(|s| rows.iter().filter(|r| r.station == s).count())
+            .collect();
+        Self {
+            rows,
+            stations,
+            station_rows,
+            max_fraction: opts.max_outlier_fraction,
+        }
+    }
+
+    /// The first station with more rows left out than the limit allows.
+    fn exceeded(&self, used: &[bool]) -> Option<CalibrationError> {
+        (0..self.stations.len()).find_map(|s| {
+            let dropped = (0..self.rows.len())
+                .filter(|&k| self.rows[k].station == s && !used[k])
                 .count();
-            (dropped as f64 > opts.max_outlier_fraction * station_rows[s] as f64).then(|| {
+            (dropped as f64 > self.max_fraction * self.station_rows[s] as f64).then(|| {
                 CalibrationError::TooManyOutliers {
-                    station: session.stations[s].clone(),
+                    station: self.stations[s].clone(),
                     excluded: dropped,
-                    rows: station_rows[s],
+                    rows: self.station_rows[s],
                 }
             })
         })
-    };
-    if let Some(e) = too_many(&used) {
-        return Err(e);
     }
+}
 
-    let sigma_s: Vec<Matrix3<f64>> = tracker_var.iter().map(|&v| unit_cov * v).collect();
-    let mut block = vec![None; nstations];
-    let mut nparams = 3;
-    for (s, b) in block.iter_mut().enumerate() {
-        if (0..rows.len()).any(|k| used[k] && rows[k].station == s) {
-            *b = Some(nparams);
-            nparams += 3;
-        }
-    }
-    if let Some(s) = block.iter().position(Option::is_none) {
-        return Err(CalibrationError::Unobservable(format!(
-            "station {} has no usable rows",
-            session.stations[s]
-        )));
-    }
-    let problem = Problem {
-        rows: &rows,
-        sigma_s,
-        block,
-        nparams,
-    };
+/// The solution of [`fit_with_outliers`].
+struct Fit {
+    x: Matrix3<f64>,
+    ys: Vec<Matrix3<f64>>,
+    noise: Noise,
+    /// Levenberg-Marquardt iterations, all passes.
+    iterations: usize,
+}
 
-    let start = closed_form_x(&rows, &used, nstations, opts)?;
+/// From the closed-form `start`: the refinement alternating with the noise
+/// estimate until both settle, then the row with the worst attitude
+/// residual left out while it is above the threshold, and again.
+fn fit_with_outliers(
+    problem: &Problem,
+    start: Matrix3<f64>,
+    opts: &JointOptions,
+    limit: &OutlierLimit,
+    used: &mut [bool],
+    outliers: &mut Vec<Outlier>,
+) -> Result<Fit, CalibrationError> {
+    let rows = problem.rows;
     let mut x = start;
-    let mut ys: Vec<Matrix3<f64>> = (0..nstations)
-        .map(|s| station_start(&rows, &used, s, &x))
+    let mut ys: Vec<Matrix3<f64>> = (0..problem.block.len())
+        .map(|s| station_start(rows, used, s, &x))
         .collect();
     let prior = Noise {
         tilt2: opts.prior_tilt_sigma.powi(2),
@@ -563,15 +716,15 @@ pub fn solve_joint(
     let mut iterations = 0;
     loop {
         for _ in 0..30 {
-            iterations += problem.refine(&used, &mut x, &mut ys, noise);
-            let Some(new) = problem.estimate_noise(&used, &x, &ys) else {
+            iterations += problem.refine(used, &mut x, &mut ys, noise);
+            let Some(new) = problem.estimate_noise(used, &x, &ys) else {
                 break;
             };
             let change = ((new.tilt2 / noise.tilt2).ln().abs())
                 .max((new.heading2 / noise.heading2).ln().abs());
             noise = new;
             if change < 1e-4 {
-                iterations += problem.refine(&used, &mut x, &mut ys, noise);
+                iterations += problem.refine(used, &mut x, &mut ys, noise);
                 break;
             }
         }
@@ -579,19 +732,14 @@ pub fn solve_joint(
         let worst = (0..rows.len())
             .filter(|&k| used[k])
             .map(|k| {
-                let y = &ys[rows[k].station];
-                let r = problem.residual(k, &x, y);
-                let w = problem
-                    .covariance(k, y, noise)
-                    .try_inverse()
-                    .unwrap_or_else(Matrix3::zeros);
-                (k, r.dot(&(w * r)).sqrt(), r.norm())
+                let (r, normalized) = problem.normalized_residual(k, &x, &ys, noise);
+                (k, normalized, r.norm())
             })
             .max_by(|a, b| a.1.total_cmp(&b.1));
         match worst {
             Some((k, d, mag)) if d > opts.outlier_threshold => {
                 used[k] = false;
-                if let Some(e) = too_many(&used) {
+                if let Some(e) = limit.exceeded(used) {
                     return Err(e);
                 }
                 outliers.push(Outlier {
@@ -604,21 +752,32 @@ pub fn solve_joint(
             _ => break,
         }
     }
+    Ok(Fit {
+        x,
+        ys,
+        noise,
+        iterations,
+    })
+}
 
-    let redundancy = (3 * used.iter().filter(|&&u| u).count()).saturating_sub(nparams);
-    // Covariance of all parameters at the solution.
-    let (h, _) = problem.normal_equations(&used, &x, &ys, noise);
+/// The covariance of all parameters at the solution; unobservable when
+/// the information matrix is singular or a rotation's 1 sigma exceeds
+/// [`JointOptions::max_sigma`].
+fn parameter_covariance(
+    problem: &Problem,
+    used: &[bool],
+    x: &Matrix3<f64>,
+    ys: &[Matrix3<f64>],
+    noise: Noise,
+    opts: &JointOptions,
+) -> Result<DMatrix<f64>, CalibrationError> {
+    let (h, _) = problem.normal_equations(used, x, ys, noise);
     let unobservable = || {
         CalibrationError::Unobservable(
             "the rows do not determine C_t^b and every station's C_g^n (the information matrix is singular)".into(),
         )
     };
     let p = h.clone().cholesky().ok_or_else(unobservable)?.inverse();
-    let block3 = |i: usize| Matrix3::from_fn(|a, b| p[(i + a, i + b)]);
-    let c_t_b_covariance = block3(0);
-    let cov_b = x * c_t_b_covariance * x.transpose();
-    let c_t_b_sigma =
-        Vector3::new(cov_b[(0, 0)], cov_b[(1, 1)], cov_b[(2, 2)]).map(|v| v.max(0.0).sqrt());
     let max_eig = p.clone().symmetric_eigenvalues().max();
     let determined = max_eig.max(0.0).sqrt() <= opts.max_sigma;
     if !determined {
@@ -628,11 +787,29 @@ pub fn solve_joint(
             opts.max_sigma.to_degrees()
         )));
     }
+    Ok(p)
+}
 
-    let mut stations = Vec::with_capacity(nstations);
+/// The 3x3 block of `p` at parameter `i`.
+fn block3(p: &DMatrix<f64>, i: usize) -> Matrix3<f64> {
+    Matrix3::from_fn(|a, b| p[(i + a, i + b)])
+}
+
+/// Each station's `C_g^n` with its covariance (from `p`) and sigmas, and
+/// the per-pose estimates of its rows used.
+fn station_results(
+    session: &Session,
+    problem: &Problem,
+    used: &[bool],
+    x: &Matrix3<f64>,
+    ys: &[Matrix3<f64>],
+    p: &DMatrix<f64>,
+) -> Vec<JointStation> {
+    let rows = problem.rows;
+    let mut stations = Vec::with_capacity(ys.len());
     for (s, y) in ys.iter().enumerate() {
         let b = problem.block[s].expect("every station has rows");
-        let covariance = block3(b);
+        let covariance = block3(p, b);
         let c_g_n = y.transpose();
         let j = angle_jacobian(y);
         let ca = j * covariance * j.transpose();
@@ -648,7 +825,7 @@ pub fn solve_joint(
         let per_pose = scatter_rows
             .iter()
             .map(|&k| {
-                let c = row_c_g_n(&rows[k].r, &x, &rows[k].s);
+                let c = row_c_g_n(&rows[k].r, x, &rows[k].s);
                 PoseEstimate {
                     row: k,
                     c_g_n: c,
@@ -667,51 +844,30 @@ pub fn solve_joint(
             per_pose,
         });
     }
-    let residuals = (0..rows.len())
+    stations
+}
+
+/// Every row's residuals at the solution, left-out rows included.
+fn row_residuals(
+    problem: &Problem,
+    used: &[bool],
+    point_normalized: &[f64],
+    x: &Matrix3<f64>,
+    ys: &[Matrix3<f64>],
+    noise: Noise,
+) -> Vec<RowResidual> {
+    let rows = problem.rows;
+    (0..rows.len())
         .map(|k| {
-            let y = &ys[rows[k].station];
-            let r = problem.residual(k, &x, y);
-            let w = problem
-                .covariance(k, y, noise)
-                .try_inverse()
-                .unwrap_or_else(Matrix3::zeros);
+            let (r, normalized) = problem.normalized_residual(k, x, ys, noise);
             RowResidual {
                 row: k,
                 attitude: r,
-                normalized: r.dot(&(w * r)).sqrt(),
+                normalized,
                 point_rms: (rows[k].point_ss / 3.0).sqrt(),
                 point_normalized: point_normalized[k],
                 used: used[k],
             }
         })
-        .collect();
-    for o in &mut outliers {
-        if o.kind == OutlierKind::Attitude {
-            let y = &ys[rows[o.row].station];
-            let r = problem.residual(o.row, &x, y);
-            let w = problem
-                .covariance(o.row, y, noise)
-                .try_inverse()
-                .unwrap_or_else(Matrix3::zeros);
-            o.normalized = r.dot(&(w * r)).sqrt();
-            o.magnitude = r.norm();
-        }
-    }
-    outliers.sort_by_key(|o| o.row);
-    Ok(JointSolution {
-        c_t_b: x,
-        c_t_b_covariance,
-        c_t_b_sigma,
-        start_c_t_b: start,
-        stations,
-        residuals,
-        outliers,
-        noise: NoiseEstimate {
-            ahrs_tilt: noise.tilt2.sqrt(),
-            ahrs_heading: noise.heading2.sqrt(),
-            tracker: tracker_var.iter().map(|v| v.sqrt()).collect(),
-            redundancy,
-        },
-        iterations,
-    })
+        .collect()
 }
