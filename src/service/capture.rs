@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use crate::files::capture::{CaptureSource, CaptureWriter, MAX_DATA_PER_RECORD};
 use crate::service::recorder::join_writer;
-use crate::service::recording::{REOPEN_INTERVAL, RecordingFile, Session, WriterHealth};
+use crate::service::recording::{OpenFiles, REOPEN_INTERVAL, RecordingFile, Session, WriterHealth};
 use crate::service::status::{Metrics, RECORD_RAW, Status};
 use trackfuse_core::time::Timestamp;
 
@@ -216,7 +216,9 @@ impl Files {
         }
         written.is_ok()
     }
+}
 
+impl OpenFiles for Files {
     fn flush(&mut self) -> Result<(), (PathBuf, io::Error)> {
         let a = self.ahrs.flush().map_err(|e| (self.ahrs_file.path(), e));
         let t = self
@@ -226,8 +228,8 @@ impl Files {
         a.and(t)
     }
 
-    fn rows_pending(&self) -> u64 {
-        self.ahrs_file.rows_pending() + self.tracker_file.rows_pending()
+    fn files(&self) -> [&RecordingFile; 2] {
+        [&self.ahrs_file, &self.tracker_file]
     }
 }
 
@@ -272,34 +274,9 @@ fn write_chunks(
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
         }
-        if last_flush.elapsed() >= Duration::from_secs(1) {
-            if let Some(f) = &mut files {
-                match f.flush() {
-                    Ok(()) => health.flushed(),
-                    Err((path, e)) => health.write_failed(&path, &e),
-                }
-            }
-            last_flush = Instant::now();
-        }
+        health.flush_if_due(&mut files, &mut last_flush);
     }
-    let Some(mut f) = files else { return Ok(()) };
-    match f.flush() {
-        Ok(()) => {
-            f.ahrs_file.sync()?;
-            f.tracker_file.sync()
-        }
-        Err((path, e)) => {
-            health.lost(f.rows_pending());
-            Err(io::Error::new(
-                e.kind(),
-                format!(
-                    "{}: {e}; {} records not written",
-                    path.display(),
-                    f.rows_pending()
-                ),
-            ))
-        }
-    }
+    health.finish(files, "records")
 }
 
 #[cfg(test)]

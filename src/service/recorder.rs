@@ -16,7 +16,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crate::files::{AhrsWriter, TrackerWriter};
-use crate::service::recording::{REOPEN_INTERVAL, RecordingFile, Session, WriterHealth};
+use crate::service::recording::{OpenFiles, REOPEN_INTERVAL, RecordingFile, Session, WriterHealth};
 use crate::service::status::{Metrics, RECORD_FUSED, Status};
 use trackfuse_core::engine::Estimates;
 use trackfuse_core::samples::{AhrsSample, TrackerReport};
@@ -160,17 +160,17 @@ impl Files {
             dir,
         })
     }
+}
 
-    /// Puts both files' rows on disk; the first failure is returned with
-    /// its file (the other is still tried).
+impl OpenFiles for Files {
     fn flush(&mut self) -> Result<(), (PathBuf, io::Error)> {
         let a = self.ahrs.flush().map_err(|e| (self.a.path(), e));
         let t = self.tracker.flush().map_err(|e| (self.t.path(), e));
         a.and(t)
     }
 
-    fn rows_pending(&self) -> u64 {
-        self.a.rows_pending() + self.t.rows_pending()
+    fn files(&self) -> [&RecordingFile; 2] {
+        [&self.a, &self.t]
     }
 }
 
@@ -225,32 +225,7 @@ fn write_rows(
                 None => health.lost(1),
             }
         }
-        if last_flush.elapsed() >= Duration::from_secs(1) {
-            if let Some(f) = &mut files {
-                match f.flush() {
-                    Ok(()) => health.flushed(),
-                    Err((path, e)) => health.write_failed(&path, &e),
-                }
-            }
-            last_flush = Instant::now();
-        }
+        health.flush_if_due(&mut files, &mut last_flush);
     }
-    let Some(mut f) = files else { return Ok(()) };
-    match f.flush() {
-        Ok(()) => {
-            f.a.sync()?;
-            f.t.sync()
-        }
-        Err((path, e)) => {
-            health.lost(f.rows_pending());
-            Err(io::Error::new(
-                e.kind(),
-                format!(
-                    "{}: {e}; {} rows not written",
-                    path.display(),
-                    f.rows_pending()
-                ),
-            ))
-        }
-    }
+    health.finish(files, "rows")
 }

@@ -232,6 +232,25 @@ pub struct WriterHealth<'a> {
     failing_since: Option<(Instant, u64)>,
 }
 
+/// What a recorder's writer thread holds open: two files and the format
+/// writers in front of them (A.csv and T.csv, or the two captures).
+pub trait OpenFiles {
+    /// Puts both files' rows on disk; the first failure is returned with
+    /// its file (the other is still tried).
+    fn flush(&mut self) -> Result<(), (PathBuf, io::Error)>;
+
+    /// The two files.
+    fn files(&self) -> [&RecordingFile; 2];
+
+    /// Rows written but not yet on disk, in both.
+    fn rows_pending(&self) -> u64 {
+        self.files().iter().map(|f| f.rows_pending()).sum()
+    }
+}
+
+/// How often the writer threads put their rows on disk.
+pub const FLUSH_INTERVAL: Duration = Duration::from_secs(1);
+
 impl<'a> WriterHealth<'a> {
     /// `what` names the recorder in messages ("recording", "device
     /// capture").
@@ -301,6 +320,46 @@ impl<'a> WriterHealth<'a> {
             );
         }
         self.worked();
+    }
+
+    /// Flushes `files` when [`FLUSH_INTERVAL`] has passed since
+    /// `last_flush`, and notes how it went.
+    pub fn flush_if_due(&mut self, files: &mut Option<impl OpenFiles>, last_flush: &mut Instant) {
+        if last_flush.elapsed() < FLUSH_INTERVAL {
+            return;
+        }
+        if let Some(f) = files {
+            match f.flush() {
+                Ok(()) => self.flushed(),
+                Err((path, e)) => self.write_failed(&path, &e),
+            }
+        }
+        *last_flush = Instant::now();
+    }
+
+    /// The last flush and sync as the thread ends; what could not be
+    /// written is counted as lost and named in the error (`rows` says
+    /// what they are: "rows", "records").
+    pub fn finish(&mut self, files: Option<impl OpenFiles>, rows: &str) -> io::Result<()> {
+        let Some(mut f) = files else { return Ok(()) };
+        match f.flush() {
+            Ok(()) => {
+                let [a, b] = f.files();
+                a.sync()?;
+                b.sync()
+            }
+            Err((path, e)) => {
+                self.lost(f.rows_pending());
+                Err(io::Error::new(
+                    e.kind(),
+                    format!(
+                        "{}: {e}; {} {rows} not written",
+                        path.display(),
+                        f.rows_pending()
+                    ),
+                ))
+            }
+        }
     }
 
     fn failed(&mut self) {

@@ -126,7 +126,7 @@ fn nothing_names_a_file_outside_the_repository() {
     ];
     let mut found = Vec::new();
     for f in files() {
-        if f.ends_with("tests/repository_references.rs") {
+        if f.ends_with("tests/repository/references.rs") {
             continue;
         }
         let Ok(text) = fs::read_to_string(&f) else {
