@@ -426,11 +426,11 @@ impl Solution {
     /// Finite, and within 10,000 km / 10,000 km/s: anything else is a
     /// numerical accident, never a position.
     fn nav_is_sane(&self) -> bool {
-        self.nav
-            .p_n
-            .iter()
-            .chain(self.nav.v_g.iter())
-            .all(|x| x.is_finite() && x.abs() < 1e7)
+        // Two loops rather than a chained iterator: the chain's `try_fold`
+        // is not always inlined (0.8 % of a replay's instructions when it
+        // was not), and this runs at every sample.
+        let sane = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite() && x.abs() < 1e7);
+        sane(&self.nav.p_n) && sane(&self.nav.v_g)
     }
 
     fn is_healthy(&self) -> bool {
