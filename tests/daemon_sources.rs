@@ -1356,7 +1356,7 @@ fn timer_keeps_rate_hz_while_the_ahrs_is_silent() {
 
 // ---------------------------------------------------------------------------
 // The engine alone across the AHRS gap of test 6 (no daemon, no timing):
-// the same failure, deterministic, in `core::engine`.
+// the same failure, deterministic, in `trackfuse_core::engine`.
 
 #[test]
 fn engine_alone_across_a_2_s_ahrs_gap_keeps_valid_poses_honest() {

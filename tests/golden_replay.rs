@@ -564,7 +564,7 @@ fn sessions_replay_live_through_the_daemon() {
         // wrongly) is millimetres.
         // A device without a clock (WIT-motion) is stamped on arrival for
         // its first 1.3 s, until its rate is known (then its sample count
-        // is its clock, `core::clock::ArrivalStamper`): somewhat wider
+        // is its clock, `trackfuse_core::clock::ArrivalStamper`): somewhat wider
         // bounds.
         let t = Tolerance::of(session.ahrs);
         assert!(

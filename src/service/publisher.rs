@@ -10,12 +10,12 @@
 //! work on it as v4-mapped addresses).
 //!
 //! `output.sick_destinations` get the SICK LiDAR-LOC 2 result message
-//! (`protocol::sick`) of the same estimate, on the same schedule, from the
+//! (`trackfuse_protocol::sick`) of the same estimate, on the same schedule, from the
 //! same socket.
 //!
 //! With `output.auth_key_file` every pose telegram is the authenticated
 //! `TFPA` of its destination's session: one HMAC per destination, on the
-//! stack (`protocol::auth`). The SICK message has no room for a MAC and
+//! stack (`trackfuse_protocol::auth`). The SICK message has no room for a MAC and
 //! goes out as it is (docs/operations.md, "Threat model").
 
 use std::io;

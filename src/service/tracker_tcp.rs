@@ -4,7 +4,7 @@
 //! With `emscon` the daemon talks as well as listens: at every connection
 //! it sends the start-up sequence and, while streaming, polls the
 //! measurement status and re-arms after a beam break
-//! (`protocol::emscon::EmsconClient`, which owns the session; this task
+//! (`trackfuse_protocol::emscon::EmsconClient`, which owns the session; this task
 //! only moves its bytes and calls its timer every [`EMSCON_TICK`]). Fixes
 //! are stamped on arrival (the notes do not say what emScon's time fields
 //! are); a beam break reported by the tracker sends a `lost` report at

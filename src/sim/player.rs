@@ -16,7 +16,7 @@
 //!
 //! An emScon capture cannot be played byte for byte: the start-up is a
 //! dialogue, and the answers recorded for one client mean nothing to
-//! another. So the player's own emScon server (`protocol::emscon`) answers
+//! another. So the player's own emScon server (`trackfuse_protocol::emscon`) answers
 //! the client, and the capture is played as what it measured: each
 //! recorded result goes out as a result with the same header and points
 //! (the same bytes), each recorded error response as a beam break, each

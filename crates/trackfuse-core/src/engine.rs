@@ -102,7 +102,7 @@ pub struct EngineConfig {
     pub time_offset: TimeOffsetModel,
     /// Raise the accelerometer noise density above `noise.accel_density`
     /// to what dead reckoning through virtual occlusions shows
-    /// (`core::noise_estimate`).
+    /// (`crate::noise_estimate`).
     pub estimate_accel_noise: bool,
 }
 
@@ -418,7 +418,7 @@ struct Solution {
     filter: ErrorStateFilter,
     /// The inertial solution alone: the accelerometer centre moved by the
     /// mechanization's increments and never by a fix (the time offset's
-    /// second differences are taken of it, `core::time_offset`).
+    /// second differences are taken of it, `crate::time_offset`).
     inertial: NavState,
 }
 
@@ -1429,7 +1429,7 @@ fn nuisance_model(n: &NoiseModel) -> NuisanceModel {
 const NUISANCE_SCALE: f64 = 0.01;
 
 /// What a virtual occlusion starting at a fix takes of the filter
-/// (`core::noise_estimate`): its estimates, and the covariance of the
+/// (`crate::noise_estimate`): its estimates, and the covariance of the
 /// reflector position, the velocity and the acceleration error in n.
 fn probe_start(
     t: Timestamp,

@@ -178,7 +178,7 @@ pub struct ErrorStateFilter {
     pub time_offset: TimeOffsetModel,
     /// The accelerometer white noise density in use, m/s^2/sqrt(Hz): the
     /// configured one or the larger one the vehicle shows
-    /// (`core::noise_estimate`).
+    /// (`crate::noise_estimate`).
     pub accel_density: f64,
 }
 
@@ -330,7 +330,7 @@ impl ErrorStateFilter {
     }
 
     /// Takes the time offset `tau` with its 1 sigma from the estimator
-    /// beside the filter (`core::time_offset`); its correlations with the
+    /// beside the filter (`crate::time_offset`); its correlations with the
     /// other states start again from zero.
     pub fn set_time_offset(&mut self, tau: f64, sigma: f64) {
         for j in 0..N {
@@ -396,7 +396,7 @@ impl ErrorStateFilter {
     /// here (the offset kept within its bound).
     pub fn update(&mut self, w: &Weighed) -> ErrorVector {
         // The time offset is a consider state: its value and variance come
-        // from `core::time_offset`, never from a fix's update (its gain row
+        // from `crate::time_offset`, never from a fix's update (its gain row
         // is zero), but its uncertainty widens every prediction and builds
         // the correlations that carry it into dead reckoning.
         let mut k: SMatrix<f64, N, 3> = w.pht * w.s_inv;

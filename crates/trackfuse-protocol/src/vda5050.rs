@@ -8,7 +8,7 @@
 //! x-y plane into it, identity by default. `theta` is the heading of the
 //! vehicle's forward axis (b's y axis, projected on the horizontal plane),
 //! counter-clockwise from the map's x axis, in (-pi, pi]: the convention of
-//! the SICK output (`protocol::sick`), turned by the transform's angle.
+//! the SICK output (`crate::sick`), turned by the transform's angle.
 //! `velocity` is in the vehicle frame of VDA 5050 (x forward, y left), from
 //! the fused velocity in n; `omega` is the heading's rate between two
 //! published messages ([`Visualizer`]).

@@ -32,7 +32,7 @@
 //!   heading 0 facing North.
 //!
 //! The daemon, `decode` and the simulated device use it through
-//! `protocol::device`.
+//! `crate::device`.
 
 use nalgebra::{Matrix3, Vector3};
 
