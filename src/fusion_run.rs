@@ -4,6 +4,7 @@
 use trackfuse_core::engine::{Engine, Refused};
 use trackfuse_core::fused::FusedState;
 use trackfuse_core::samples::{AhrsSample, TrackerReport};
+use trackfuse_core::steps::StepObserver;
 
 /// An input the engine refused, with where it came from (`PA`, `PT`: a
 /// row's place in its file, or `()`).
@@ -26,17 +27,17 @@ pub enum Refusal<PA, PT> {
 /// and hands every fused state to `on_state`. Stops at the first error of
 /// either stream or of `on_state`. Samples the engine refuses are counted
 /// by the engine and skipped ([`fuse_placed_streams`] reports them).
-pub fn fuse_streams<E>(
-    engine: &mut Engine,
+pub fn fuse_streams<E, O: StepObserver + Clone>(
+    engine: &mut Engine<O>,
     ahrs: impl IntoIterator<Item = Result<AhrsSample, E>>,
     tracker: impl IntoIterator<Item = Result<TrackerReport, E>>,
-    on_state: impl FnMut(&FusedState) -> Result<(), E>,
+    mut on_state: impl FnMut(&FusedState) -> Result<(), E>,
 ) -> Result<(), E> {
     fuse_placed_streams(
         engine,
         ahrs.into_iter().map(|r| r.map(|s| (s, ()))),
         tracker.into_iter().map(|r| r.map(|t| (t, ()))),
-        on_state,
+        |_, state| on_state(state),
         |_: Refusal<(), ()>| Ok(()),
     )
 }
@@ -44,12 +45,13 @@ pub fn fuse_streams<E>(
 /// [`fuse_streams`] over items that carry where they came from: each
 /// input the engine refuses goes to `on_refused` with its place, which may
 /// stop the run with an error (replay without `--skip-bad-rows`) or count
-/// it and go on.
-pub fn fuse_placed_streams<E, PA, PT>(
-    engine: &mut Engine,
+/// it and go on. `on_state` also gets the engine's step observer (the
+/// smoother takes each state after the steps that led to it).
+pub fn fuse_placed_streams<E, PA, PT, O: StepObserver + Clone>(
+    engine: &mut Engine<O>,
     ahrs: impl IntoIterator<Item = Result<(AhrsSample, PA), E>>,
     tracker: impl IntoIterator<Item = Result<(TrackerReport, PT), E>>,
-    mut on_state: impl FnMut(&FusedState) -> Result<(), E>,
+    mut on_state: impl FnMut(&mut O, &FusedState) -> Result<(), E>,
     mut on_refused: impl FnMut(Refusal<PA, PT>) -> Result<(), E>,
 ) -> Result<(), E> {
     let mut tracker = tracker.into_iter().peekable();
@@ -73,7 +75,7 @@ pub fn fuse_placed_streams<E, PA, PT>(
             }
         }
         match engine.on_ahrs(sample) {
-            Ok(state) => on_state(&state)?,
+            Ok(state) => on_state(engine.observer_mut(), &state)?,
             Err(why) => on_refused(Refusal::Ahrs { sample, place, why })?,
         }
     }
@@ -81,7 +83,7 @@ pub fn fuse_placed_streams<E, PA, PT>(
     // errors all the same, so a damaged file is never silently accepted.
     // What the engine would refuse of them, a copy of it tells (the
     // engine's own counters stay those of the fused reports).
-    let mut probe: Option<Engine> = None;
+    let mut probe: Option<Engine<O>> = None;
     for item in tracker {
         let (report, place) = item?;
         let probe = probe.get_or_insert_with(|| engine.clone());

@@ -17,6 +17,9 @@ pub struct PlotPoint {
     pub sigma_h: f64,
     /// Horizontal error against truth, m, when a truth file was given.
     pub error_h: Option<f64>,
+    /// With `--smooth`, on a smoothed row: the forward filter's error
+    /// against truth before smoothing, m.
+    pub forward_error_h: Option<f64>,
 }
 
 /// Keeps every `stride`-th sample and every mode change, so the SVG stays
@@ -122,21 +125,7 @@ fn draw_top_view<'a>(
         .draw()?;
     for mode in [Mode::Tracker, Mode::DeadReckoning] {
         // One polyline per run of this mode.
-        let mut runs: Vec<Vec<(f64, f64)>> = Vec::new();
-        let mut open = false;
-        for p in points {
-            if p.mode == mode {
-                if !open {
-                    runs.push(Vec::new());
-                    open = true;
-                }
-                if let Some(r) = runs.last_mut() {
-                    r.push((p.x, p.y));
-                }
-            } else {
-                open = false;
-            }
-        }
+        let runs = runs_of(points, |p| (p.mode == mode).then_some((p.x, p.y)));
         let colour = mode_colour(mode);
         for (i, run) in runs.into_iter().enumerate() {
             let series = chart.draw_series(LineSeries::new(run, colour.stroke_width(2)))?;
@@ -155,46 +144,8 @@ fn draw_top_view<'a>(
     Ok(())
 }
 
-fn draw_time_series<'a>(
-    area: &Area<'a>,
-    points: &[PlotPoint],
-) -> Result<(), Box<dyn std::error::Error + 'a>> {
-    let t0 = points.first().map_or(0.0, |p| p.t_s);
-    let t1 = points.last().map_or(1.0, |p| p.t_s).max(t0 + 1e-3);
-    let finite = |v: f64| v.is_finite() && v > 0.0;
-    let mut lo = f64::MAX;
-    let mut hi = f64::MIN;
-    for p in points {
-        for v in [Some(p.sigma_h), p.error_h].into_iter().flatten() {
-            if finite(v) {
-                lo = lo.min(v);
-                hi = hi.max(v);
-            }
-        }
-    }
-    if lo > hi {
-        (lo, hi) = (1e-6, 1.0);
-    }
-    let (lo, hi) = ((lo / 2.0).max(1e-9), hi * 2.0);
-    let has_truth = points.iter().any(|p| p.error_h.is_some());
-    let caption = if has_truth {
-        "horizontal sigma claimed and error against truth"
-    } else {
-        "horizontal sigma claimed"
-    };
-    let mut chart = ChartBuilder::on(area)
-        .caption(caption, ("sans-serif", 18))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d(0.0..(t1 - t0), (lo..hi).log_scale())?;
-    chart
-        .configure_mesh()
-        .x_desc("time since start [s]")
-        .y_desc("horizontal, log scale")
-        .y_label_formatter(&|v| length_label(*v))
-        .draw()?;
-    // Occlusions shaded: spans where the mode is dead reckoning.
+/// The dead-reckoning spans, s since `t0` (an open one ends at `t1`).
+fn dead_reckoning_spans(points: &[PlotPoint], t0: f64, t1: f64) -> Vec<(f64, f64)> {
     let mut start = None;
     let mut spans = Vec::new();
     for p in points {
@@ -210,12 +161,105 @@ fn draw_time_series<'a>(
     if let Some(s) = start {
         spans.push((s, t1 - t0));
     }
+    spans
+}
+
+/// The points `f` gives, one polyline per run of consecutive points it
+/// gives one for.
+fn runs_of(
+    points: &[PlotPoint],
+    f: impl Fn(&PlotPoint) -> Option<(f64, f64)>,
+) -> Vec<Vec<(f64, f64)>> {
+    let mut runs: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut open = false;
+    for p in points {
+        match f(p) {
+            Some(xy) => {
+                if !open {
+                    runs.push(Vec::new());
+                    open = true;
+                }
+                if let Some(r) = runs.last_mut() {
+                    r.push(xy);
+                }
+            }
+            None => open = false,
+        }
+    }
+    runs
+}
+
+fn draw_time_series<'a>(
+    area: &Area<'a>,
+    points: &[PlotPoint],
+) -> Result<(), Box<dyn std::error::Error + 'a>> {
+    let t0 = points.first().map_or(0.0, |p| p.t_s);
+    let t1 = points.last().map_or(1.0, |p| p.t_s).max(t0 + 1e-3);
+    let finite = |v: f64| v.is_finite() && v > 0.0;
+    let mut lo = f64::MAX;
+    let mut hi = f64::MIN;
+    for p in points {
+        for v in [Some(p.sigma_h), p.error_h, p.forward_error_h]
+            .into_iter()
+            .flatten()
+        {
+            if finite(v) {
+                lo = lo.min(v);
+                hi = hi.max(v);
+            }
+        }
+    }
+    if lo > hi {
+        (lo, hi) = (1e-6, 1.0);
+    }
+    let (lo, hi) = ((lo / 2.0).max(1e-9), hi * 2.0);
+    let has_truth = points.iter().any(|p| p.error_h.is_some());
+    let smoothed = points.iter().any(|p| p.forward_error_h.is_some());
+    let caption = match (has_truth, smoothed) {
+        (true, true) => "horizontal sigma claimed, error against truth forward and smoothed",
+        (true, false) => "horizontal sigma claimed and error against truth",
+        _ => "horizontal sigma claimed",
+    };
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..(t1 - t0), (lo..hi).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc("time since start [s]")
+        .y_desc("horizontal, log scale")
+        .y_label_formatter(&|v| length_label(*v))
+        .draw()?;
+    // Occlusions shaded: spans where the mode is dead reckoning.
+    let spans = dead_reckoning_spans(points, t0, t1);
     let shade = mode_colour(Mode::DeadReckoning).mix(0.12);
     chart.draw_series(
         spans
             .iter()
             .map(|&(a, b)| Rectangle::new([(a, lo), (b, hi)], shade.filled())),
     )?;
+    if smoothed {
+        // The forward filter's error where smoothing changed the row, one
+        // polyline per smoothed occlusion.
+        let grey = RGBColor(0x55, 0x55, 0x55);
+        let runs = runs_of(points, |p| {
+            p.forward_error_h
+                .filter(|&e| finite(e))
+                .map(|e| (p.t_s - t0, e))
+        });
+        for (i, run) in runs.into_iter().enumerate() {
+            let series = chart.draw_series(LineSeries::new(run, grey.stroke_width(2)))?;
+            if i == 0 {
+                series
+                    .label("|error| forward, before smoothing")
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 20, y)], grey.stroke_width(3))
+                    });
+            }
+        }
+    }
     if has_truth {
         let err: Vec<(f64, f64)> = points
             .iter()
@@ -223,7 +267,11 @@ fn draw_time_series<'a>(
             .collect();
         chart
             .draw_series(LineSeries::new(err, RED.mix(0.6).stroke_width(1)))?
-            .label("|error| against truth")
+            .label(if smoothed {
+                "|error| against truth (smoothed)"
+            } else {
+                "|error| against truth"
+            })
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(3)));
     }
     let sigma: Vec<(f64, f64)> = points
@@ -272,6 +320,7 @@ mod tests {
                 y: 0.0,
                 sigma_h: 1.0,
                 error_h: None,
+                forward_error_h: None,
             });
         }
         assert!(d.points.iter().any(|p| p.t_s == 500.0) && d.points.iter().any(|p| p.t_s == 503.0));
@@ -295,6 +344,7 @@ mod tests {
                 y: (i as f64 * 0.1).sin(),
                 sigma_h: 1e-4 * (1.0 + i as f64),
                 error_h: Some(5e-5),
+                forward_error_h: (i > 50).then_some(1e-3),
             })
             .collect();
         write_replay_plot(&path, "test", &pts).unwrap();
@@ -302,6 +352,7 @@ mod tests {
         assert!(
             svg.starts_with("<svg") && svg.contains("dead_reckoning") && svg.contains("sigma_m")
         );
+        assert!(svg.contains("before smoothing") && svg.contains("(smoothed)"));
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

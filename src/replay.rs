@@ -11,9 +11,11 @@ use std::fmt;
 use std::io::{BufRead, Write};
 use std::path::Path;
 use trackfuse_core::engine::{
-    Engine, EngineConfig, EngineStats, Estimates, MAX_FIX_RANGE_M, MAX_SPECIFIC_FORCE, Refused,
+    Engine, EngineStats, Estimates, MAX_FIX_RANGE_M, MAX_SPECIFIC_FORCE, Refused,
 };
 use trackfuse_core::fused::{FusedState, Mode};
+use trackfuse_core::smoother::{RowFate, SmoothedRow, SmoothingStats};
+use trackfuse_core::steps::StepObserver;
 use trackfuse_core::time::Timestamp;
 
 /// What happened during a replay, for the closing summary.
@@ -41,6 +43,8 @@ pub struct ReplaySummary {
     /// Where the time offset started: its value and 1 sigma, s, and the
     /// T.csv line it was read from (none: the config).
     pub offset_start: Option<(f64, f64, Option<usize>)>,
+    /// With `--smooth`: what smoothing did.
+    pub smoothing: Option<SmoothingSummary>,
     dr_start: Option<Timestamp>,
     last_state: Option<(Mode, f64)>,
 }
@@ -58,7 +62,138 @@ pub struct TruthComparison {
     last_dr_error: Option<f64>,
 }
 
+/// What `--smooth` did, for the summary.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SmoothingSummary {
+    /// The smoother's own counts, at the end.
+    pub stats: SmoothingStats,
+    /// With a truth file: one entry per smoothed occlusion.
+    pub occlusions: Vec<SmoothedOcclusion>,
+    /// Smoothed rows with a truth error: the sum of (error / sigma)^2,
+    /// horizontal, and their count.
+    pub normalised_sq_sum: f64,
+    pub normalised_n: u64,
+    open: Option<SmoothedOcclusion>,
+}
+
+/// One smoothed occlusion against truth, horizontal errors, m.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SmoothedOcclusion {
+    pub start: Timestamp,
+    pub duration_s: f64,
+    /// The forward filter's error at the occlusion's last row, and its
+    /// largest inside it.
+    pub forward_end_m: f64,
+    pub forward_worst_m: f64,
+    /// The smoothed output's largest error inside it.
+    pub smoothed_worst_m: f64,
+}
+
+impl SmoothingSummary {
+    /// Accounts for one output row, with the forward and the smoothed
+    /// state's horizontal errors against truth when known.
+    pub fn observe(&mut self, row: &SmoothedRow, forward_error: Option<f64>, error: Option<f64>) {
+        if row.fate != RowFate::Smoothed {
+            if let Some(o) = self.open.take() {
+                self.occlusions.push(o);
+            }
+            return;
+        }
+        let (Some(fwd), Some(err)) = (forward_error, error) else {
+            return;
+        };
+        let t = row.smoothed.t;
+        let o = self.open.get_or_insert(SmoothedOcclusion {
+            start: t,
+            duration_s: 0.0,
+            forward_end_m: 0.0,
+            forward_worst_m: 0.0,
+            smoothed_worst_m: 0.0,
+        });
+        o.duration_s = t.secs_since(o.start);
+        o.forward_end_m = fwd;
+        o.forward_worst_m = o.forward_worst_m.max(fwd);
+        o.smoothed_worst_m = o.smoothed_worst_m.max(err);
+        let sigma = row.smoothed.sigma_horizontal();
+        if sigma > 0.0 {
+            self.normalised_sq_sum += (err / sigma).powi(2);
+            self.normalised_n += 1;
+        }
+    }
+
+    /// Closes the occlusion still open at the end of the recording.
+    pub fn finish(&mut self, stats: &SmoothingStats) {
+        if let Some(o) = self.open.take() {
+            self.occlusions.push(o);
+        }
+        self.stats = stats.clone();
+    }
+
+    /// RMS of the smoothed rows' error over their sigma (1 if honest).
+    pub fn normalised_rms(&self) -> f64 {
+        (self.normalised_sq_sum / self.normalised_n as f64).sqrt()
+    }
+}
+
+impl fmt::Display for SmoothingSummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let s = &self.stats;
+        if s.smoothed == 0 {
+            write!(
+                f,
+                "smoothing: no occlusion ended in a reacquisition, nothing to smooth; the output is the forward filter's"
+            )?;
+        } else {
+            write!(
+                f,
+                "smoothing: {} occlusions smoothed ({} rows); correction worst {:.2} mm, median of each occlusion's worst {:.2} mm",
+                s.smoothed,
+                s.rows_smoothed,
+                max(&s.worst_corrections_m) * 1e3,
+                median(&s.worst_corrections_m) * 1e3
+            )?;
+        }
+        if s.forward_only() > 0 {
+            write!(
+                f,
+                "; left forward-only: {} ended invalid (no fix within fusion.max_dead_reckoning_s), {} at the end of the recording, {} in a restart",
+                s.ended_invalid, s.ended_unfinished, s.ended_restart
+            )?;
+        }
+        writeln!(f)?;
+        if !self.occlusions.is_empty() {
+            let worst: Vec<f64> = self.occlusions.iter().map(|o| o.smoothed_worst_m).collect();
+            let end: Vec<f64> = self.occlusions.iter().map(|o| o.forward_end_m).collect();
+            let ratio: Vec<f64> = self
+                .occlusions
+                .iter()
+                .map(|o| o.smoothed_worst_m / o.forward_end_m)
+                .collect();
+            writeln!(
+                f,
+                "against truth in smoothed occlusions (horizontal): worst error median {:.2} mm, max {:.2} mm; forward error at the occlusion's end median {:.2} mm; smoothed worst / forward end median {:.3}; smoothed error/sigma RMS {:.2}",
+                median(&worst) * 1e3,
+                max(&worst) * 1e3,
+                median(&end) * 1e3,
+                median(&ratio),
+                self.normalised_rms()
+            )?;
+        }
+        Ok(())
+    }
+}
+
 impl ReplaySummary {
+    /// A summary to fill, comparing against truth with `with_truth`,
+    /// reporting on smoothing with `smoothing`.
+    pub fn new(with_truth: bool, smoothing: bool) -> Self {
+        Self {
+            truth: with_truth.then(TruthComparison::default),
+            smoothing: smoothing.then(SmoothingSummary::default),
+            ..Default::default()
+        }
+    }
+
     /// Accounts for one fused state; `error_h` is its horizontal error
     /// against truth when known.
     pub fn observe(&mut self, s: &FusedState, error_h: Option<f64>) {
@@ -191,6 +326,9 @@ impl fmt::Display for ReplaySummary {
         if self.skipped.total() > 0 {
             writeln!(f, "skipped rows (--skip-bad-rows): {}", self.skipped)?;
         }
+        if let Some(s) = &self.smoothing {
+            write!(f, "{s}")?;
+        }
         if let Some(t) = &self.truth {
             let rms = |s: f64, n: u64| {
                 if n == 0 {
@@ -276,15 +414,6 @@ fn write_estimates(
     )
 }
 
-/// The engine for a replay, with a fresh summary.
-pub fn engine_and_summary(cfg: EngineConfig, with_truth: bool) -> (Engine, ReplaySummary) {
-    let summary = ReplaySummary {
-        truth: with_truth.then(TruthComparison::default),
-        ..Default::default()
-    };
-    (Engine::new(cfg), summary)
-}
-
 /// Replays two sample streams through `engine` into `out`, calling
 /// `observe` with every fused state after it is written. Stops at the first
 /// malformed row (an input error naming file, line and column), at the
@@ -295,36 +424,47 @@ pub fn replay<RA: BufRead, RT: BufRead, W: Write>(
     ahrs: &mut AhrsReader<RA>,
     tracker: &mut TrackerReader<RT>,
     out: &mut OutputWriter<W>,
-    observe: impl FnMut(&FusedState),
+    mut observe: impl FnMut(&FusedState),
 ) -> Result<(), CliError> {
-    replay_rows(engine, ahrs, tracker, out, observe, |_, e| {
-        Err(CliError::Input(vec![e]))
-    })
+    replay_rows(
+        engine,
+        ahrs,
+        tracker,
+        out,
+        |_, state, out| {
+            write_row(out, state)?;
+            observe(state);
+            Ok(())
+        },
+        |_, e| Err(CliError::Input(vec![e])),
+    )
 }
 
-/// [`replay`], with `on_refused` deciding about each row the engine
-/// refuses: an error stops the replay, `Ok` skips the row
-/// (`--skip-bad-rows`).
-pub fn replay_rows<RA: BufRead, RT: BufRead, W: Write>(
-    engine: &mut Engine,
+/// Writes one row of OUT.csv.
+pub fn write_row<W: Write>(out: &mut OutputWriter<W>, state: &FusedState) -> Result<(), CliError> {
+    out.write(state)
+        .map_err(|e| CliError::Runtime(anyhow::anyhow!("cannot write the output: {e}")))
+}
+
+/// [`replay`], with `deliver` taking each fused state (with the engine's
+/// step observer, and the output to write to), and `on_refused` deciding
+/// about each row the engine refuses: an error stops the replay, `Ok`
+/// skips the row (`--skip-bad-rows`).
+pub fn replay_rows<O: StepObserver + Clone, RA: BufRead, RT: BufRead, W: Write>(
+    engine: &mut Engine<O>,
     ahrs: &mut AhrsReader<RA>,
     tracker: &mut TrackerReader<RT>,
     out: &mut OutputWriter<W>,
-    mut observe: impl FnMut(&FusedState),
+    mut deliver: impl FnMut(&mut O, &FusedState, &mut OutputWriter<W>) -> Result<(), CliError>,
     mut on_refused: impl FnMut(RefusedKind, InputError) -> Result<(), CliError>,
 ) -> Result<(), CliError> {
     let ahrs_path = ahrs.path().to_path_buf();
     let tracker_path = tracker.path().to_path_buf();
-    fuse_placed_streams::<CliError, _, _>(
+    fuse_placed_streams::<CliError, _, _, O>(
         engine,
         std::iter::from_fn(|| ahrs.next_placed()).map(|r| r.map_err(CliError::from)),
         std::iter::from_fn(|| tracker.next_placed()).map(|r| r.map_err(CliError::from)),
-        |state| {
-            out.write(state)
-                .map_err(|e| CliError::Runtime(anyhow::anyhow!("cannot write the output: {e}")))?;
-            observe(state);
-            Ok(())
-        },
+        |observer, state| deliver(observer, state, out),
         |refusal| {
             let (kind, error) = refused_row(&refusal, &ahrs_path, &tracker_path);
             on_refused(kind, error)

@@ -3,14 +3,15 @@
 use crate::error::CliError;
 use crate::files::{AhrsReader, OutputWriter, TrackerReader, TruthReader, TruthRow};
 use crate::plot::{PlotDecimator, PlotPoint, write_replay_plot};
-use crate::replay::{RefusedKind, RefusedRows, engine_and_summary, replay_rows};
+use crate::replay::{RefusedKind, RefusedRows, ReplaySummary, replay_rows, write_row};
 use anyhow::Context;
 use std::fs::File;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
-use trackfuse_core::engine::EngineConfig;
+use trackfuse_core::engine::{Engine, EngineConfig};
 use trackfuse_core::filter::TimeOffsetModel;
-use trackfuse_core::fused::Mode;
+use trackfuse_core::fused::{FusedState, Mode};
+use trackfuse_core::smoother::{RowFate, SMOOTHING_TAIL_S, SmoothedRow, Smoother};
 use trackfuse_core::time::Timestamp;
 
 #[derive(Debug, clap::Args)]
@@ -37,6 +38,11 @@ pub struct ReplayArgs {
     /// Print no summary.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Smooth the dead reckoning over each occlusion with the fixes after
+    /// it as well as before it (a fixed-interval smoother, offline only;
+    /// docs/replay.md, "Smoothing"). OUT.csv keeps its columns and modes.
+    #[arg(long)]
+    pub smooth: bool,
     /// Skip the rows the fusion engine refuses (a pitch beyond +-90 deg, a
     /// specific force above 500 m/s^2, a fix more than 10 km away) and
     /// count them in the summary, instead of stopping with exit code 2.
@@ -83,11 +89,55 @@ impl TruthTrack {
     }
 }
 
+/// Where each output row goes besides OUT.csv: the summary, the truth
+/// comparison and the plot.
+struct RowObservers {
+    summary: ReplaySummary,
+    truth: Option<TruthTrack>,
+    plot: Option<PlotDecimator>,
+}
+
+impl RowObservers {
+    fn error_of(&mut self, state: &FusedState) -> Option<f64> {
+        match state.mode {
+            Mode::Invalid => None,
+            _ => self
+                .truth
+                .as_mut()
+                .and_then(|t| t.horizontal_error(state.t, state.position.x, state.position.y)),
+        }
+    }
+
+    fn row(&mut self, row: &SmoothedRow) {
+        let state = &row.smoothed;
+        let error_h = self.error_of(state);
+        let forward_error_h = match row.fate {
+            RowFate::Smoothed => self.error_of(&row.forward),
+            _ => None,
+        };
+        self.summary.observe(state, error_h);
+        if let Some(s) = self.summary.smoothing.as_mut() {
+            s.observe(row, forward_error_h, error_h);
+        }
+        if let Some(p) = self.plot.as_mut() {
+            p.push(PlotPoint {
+                t_s: state.t.as_secs_f64(),
+                mode: state.mode,
+                x: state.position.x,
+                y: state.position.y,
+                sigma_h: state.sigma_horizontal(),
+                error_h,
+                forward_error_h,
+            });
+        }
+    }
+}
+
 pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
     let started = std::time::Instant::now();
     refuse_overwriting(args)?;
     let config = crate::config::load(&args.config).map_err(CliError::Input)?;
-    let mut truth = args.truth.as_deref().map(read_truth).transpose()?;
+    let truth = args.truth.as_deref().map(read_truth).transpose()?;
     let mut ahrs = AhrsReader::new(open(&args.ahrs)?, &args.ahrs);
     let mut tracker = TrackerReader::new(open(&args.tracker)?, &args.tracker, None);
     let out_file = File::create(&args.output)
@@ -96,46 +146,83 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
         .with_context(|| format!("cannot write {}", args.output.display()))?;
     let (engine_config, recorded_line) = engine_config(&config, &args.tracker)?;
     let offset_start = engine_config.time_offset;
-    let (mut engine, mut summary) = engine_and_summary(engine_config, truth.is_some());
-    summary.offset_start = Some((offset_start.initial, offset_start.sigma, recorded_line));
     let expected = truth.as_ref().map_or(100_000, |t| t.rows.len());
-    let mut plot = args
-        .plot
-        .as_ref()
-        .map(|_| PlotDecimator::new(expected, 20_000));
-
+    let mut summary = ReplaySummary::new(truth.is_some(), args.smooth);
+    summary.offset_start = Some((offset_start.initial, offset_start.sigma, recorded_line));
+    let mut observers = RowObservers {
+        summary,
+        truth,
+        plot: args
+            .plot
+            .as_ref()
+            .map(|_| PlotDecimator::new(expected, 20_000)),
+    };
     let mut skipped = RefusedRows::default();
-    replay_rows(
-        &mut engine,
-        &mut ahrs,
-        &mut tracker,
-        &mut out,
-        |state| {
-            let error_h = match state.mode {
-                Mode::Invalid => None,
-                _ => truth
-                    .as_mut()
-                    .and_then(|t| t.horizontal_error(state.t, state.position.x, state.position.y)),
-            };
-            summary.observe(state, error_h);
-            if let Some(p) = plot.as_mut() {
-                p.push(PlotPoint {
-                    t_s: state.t.as_secs_f64(),
-                    mode: state.mode,
-                    x: state.position.x,
-                    y: state.position.y,
-                    sigma_h: state.sigma_horizontal(),
-                    error_h,
+    let on_refused = |kind, error| skip_or_stop(args.skip_bad_rows, &mut skipped, kind, error);
+    if args.smooth {
+        let smoother = Smoother::new(
+            engine_config.c_g_n,
+            engine_config.lever_arm_b,
+            SMOOTHING_TAIL_S,
+        );
+        let mut engine = Engine::with_observer(engine_config, smoother);
+        replay_rows(
+            &mut engine,
+            &mut ahrs,
+            &mut tracker,
+            &mut out,
+            |smoother, state, out| {
+                let mut written = Ok(());
+                smoother.push_row(state, |row| {
+                    if written.is_ok() {
+                        written = write_row(out, &row.smoothed);
+                    }
+                    observers.row(row);
                 });
+                written
+            },
+            on_refused,
+        )?;
+        let mut written = Ok(());
+        engine.observer_mut().finish(|row| {
+            if written.is_ok() {
+                written = write_row(&mut out, &row.smoothed);
             }
-        },
-        |kind, error| skip_or_stop(args.skip_bad_rows, &mut skipped, kind, error),
-    )?;
+            observers.row(row);
+        });
+        written?;
+        if let Some(s) = observers.summary.smoothing.as_mut() {
+            s.finish(engine.observer().stats());
+        }
+        observers.summary.engine = engine.stats();
+        observers.summary.estimates = engine.estimates();
+    } else {
+        let mut engine = Engine::new(engine_config);
+        replay_rows(
+            &mut engine,
+            &mut ahrs,
+            &mut tracker,
+            &mut out,
+            |_, state, out| {
+                write_row(out, state)?;
+                observers.row(&SmoothedRow {
+                    forward: *state,
+                    smoothed: *state,
+                    fate: RowFate::Passed,
+                });
+                Ok(())
+            },
+            on_refused,
+        )?;
+        observers.summary.engine = engine.stats();
+        observers.summary.estimates = engine.estimates();
+    }
+    let RowObservers {
+        mut summary, plot, ..
+    } = observers;
     summary.skipped = skipped;
     out.finish()
         .with_context(|| format!("cannot write {}", args.output.display()))?;
-    summary.engine = engine.stats();
-    summary.estimates = engine.estimates();
     if let (Some(path), Some(p)) = (&args.plot, plot) {
         write_plot(args, path, &p)?;
     }

@@ -61,7 +61,7 @@ pub fn run_engine(
 pub fn run_merged(cfg: EngineConfig, sim: &Simulation) -> (Vec<FusedState>, Engine) {
     let mut engine = Engine::new(cfg);
     let mut out = Vec::with_capacity(sim.ahrs.len());
-    fuse_streams::<()>(
+    fuse_streams::<(), _>(
         &mut engine,
         sim.ahrs.iter().map(|a| Ok(*a)),
         sim.tracker.iter().map(|r| Ok(*r)),

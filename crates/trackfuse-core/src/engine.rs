@@ -17,6 +17,7 @@ use super::fused::{FusedState, Mode};
 use super::mechanization::{ForcePolynomial, NavState, advance};
 use super::noise_estimate::{MOVING_SPEED_MPS, NoiseEstimator, ProbeStart};
 use super::samples::{AhrsSample, TrackerReport};
+use super::steps::{NoObserver, StepObserver};
 use super::time::Timestamp;
 use super::time_offset::{FixSample, NuisanceModel, TimeOffsetEstimator};
 use nalgebra::{Matrix3, Vector3};
@@ -175,7 +176,7 @@ impl Estimates {
     /// What the engine starts from before any fix: the priors of `cfg`.
     pub fn prior(cfg: &EngineConfig) -> Self {
         let f = ErrorStateFilter::new(cfg.noise, cfg.time_offset, Vector3::zeros());
-        Engine::estimates_of(&f, &NoiseEstimator::new(cfg.noise.accel_density))
+        Engine::<NoObserver>::estimates_of(&f, &NoiseEstimator::new(cfg.noise.accel_density))
     }
 }
 
@@ -534,6 +535,26 @@ impl Solution {
         moved > FORCE_REBUILD_MPS2
     }
 
+    /// Starts a virtual occlusion at an accepted fix if the noise
+    /// estimator wants one (`crate::noise_estimate`).
+    fn start_noise_probe(
+        &self,
+        fix: &FixPrediction,
+        iv: &Interval,
+        noise_estimator: &mut NoiseEstimator,
+    ) {
+        if noise_estimator.wants_start(fix.t, fix.speed) {
+            noise_estimator.start(probe_start(
+                fix.t,
+                &self.filter,
+                &fix.lever_cols,
+                &iv.c_b_n_next,
+                &fix.c_g_n,
+                &iv.force.at(fix.tau_in),
+            ));
+        }
+    }
+
     /// Gives the time-offset estimator the accepted fix with the inertial
     /// solution at its time (for its second differences; `lever_rate_g` is
     /// the lever arm's lagged rate in g). On a new offset, moves the
@@ -657,8 +678,11 @@ fn reflector_shift(v_r: Vector3<f64>, a_r: Vector3<f64>, tau: f64) -> Vector3<f6
     -v_r * tau + a_r * (0.5 * tau * tau)
 }
 
+/// The fusion engine; `O` is told about every covariance step
+/// ([`crate::steps`]; the smoother looks back over them), nobody by
+/// default.
 #[derive(Debug, Clone)]
-pub struct Engine {
+pub struct Engine<O = NoObserver> {
     cfg: EngineConfig,
     prev: Option<Node>,
     cur: Option<Node>,
@@ -685,11 +709,19 @@ pub struct Engine {
     /// fix's own prediction holds).
     lever_rate_lag_g: [Vector3<f64>; 2],
     stats: EngineStats,
+    observer: O,
 }
 
 impl Engine {
     pub fn new(cfg: EngineConfig) -> Self {
-        Self {
+        Self::with_observer(cfg, NoObserver)
+    }
+}
+
+impl<O: StepObserver> Engine<O> {
+    /// An engine that tells `observer` about every covariance step.
+    pub fn with_observer(cfg: EngineConfig, observer: O) -> Self {
+        Engine {
             prev: None,
             cur: None,
             pending: ReportQueue::new(),
@@ -707,8 +739,17 @@ impl Engine {
             time_offset: TimeOffsetEstimator::new(cfg.time_offset, nuisance_model(&cfg.noise)),
             lever_rate_lag_g: [Vector3::zeros(); 2],
             stats: EngineStats::default(),
+            observer,
             cfg,
         }
+    }
+
+    pub fn observer(&self) -> &O {
+        &self.observer
+    }
+
+    pub fn observer_mut(&mut self) -> &mut O {
+        &mut self.observer
     }
 
     pub fn config(&self) -> &EngineConfig {
@@ -990,6 +1031,9 @@ impl Engine {
         self.lost_since_fix = false;
         self.reject_streak = None;
         self.needs_reinit = false;
+        if let Some(s) = self.solution.as_ref() {
+            self.observer.restarted(t_state, None, Some(&s.filter.cov));
+        }
     }
 
     /// Specific force in g at a node, corrected for the estimated bias and
@@ -1109,6 +1153,7 @@ impl Engine {
             self.solution = None;
             self.last_fix = None;
             self.stats.resets += 1;
+            self.observer.restarted(next.t, None, None);
         }
     }
 
@@ -1179,11 +1224,16 @@ impl Engine {
                 }
                 self.lost_since_fix = lost_after;
                 self.jump = Some((z - before).norm());
+                if let Some(s) = self.solution.as_ref() {
+                    // The covariance as the gap's fixes left it.
+                    self.observer.restarted(next.t, None, Some(&s.filter.cov));
+                }
             }
             None => {
                 // Nothing to restart from: invalid until the next fix,
                 // which then initialises (keeping the sensor errors).
                 self.lost_since_fix = true;
+                self.observer.restarted(next.t, None, None);
             }
         }
     }
@@ -1226,9 +1276,11 @@ impl Engine {
         let dc = t.secs_since(s.cov_t);
         if dc > 0.0 && (with_covariance || dc >= COVARIANCE_STEP_S) {
             let f_g = iv.force.at(t.secs_since(iv.t_k));
-            s.filter
+            let step = s
+                .filter
                 .propagate(dc, &iv.c_b_n_next, &cfg.c_g_n, &f_g, iv.h);
             s.cov_t = t;
+            self.observer.propagated(t, &step, &s.filter.cov);
         }
     }
 
@@ -1279,6 +1331,7 @@ impl Engine {
                 self.cfg.estimate_accel_noise,
                 &mut self.noise_estimator,
             );
+            self.observer.updated(t, &weighed, &s.filter.cov);
             let offset_moved =
                 s.follow_time_offset(&fix, &self.lever_rate_lag_g[1], &mut self.time_offset);
             force_moved || offset_moved
@@ -1292,6 +1345,8 @@ impl Engine {
                 self.stats.run_resets += 1;
             }
             s.reinitialise_from_fix(&fix, run);
+            self.observer
+                .restarted(t, inn.as_ref(), Some(&s.filter.cov));
             self.noise_estimator.drop_probes();
             self.time_offset.drop_nodes();
             true
@@ -1303,6 +1358,7 @@ impl Engine {
             self.solution = None;
             self.last_fix = None;
             self.stats.resets += 1;
+            self.observer.restarted(t, None, None);
             return true;
         }
         let c_g_n = fix.c_g_n;
@@ -1315,19 +1371,8 @@ impl Engine {
         let tau = s.filter.tau;
         let z_at_t = z + v_r * tau - fix.a_r * (0.5 * tau * tau);
         let fix_var = r + v_r.component_mul(&v_r) * s.filter.cov[(TAU, TAU)];
-        if accepted
-            && self.cfg.estimate_accel_noise
-            && self.noise_estimator.wants_start(t, fix.speed)
-        {
-            let start = probe_start(
-                t,
-                &s.filter,
-                &fix.lever_cols,
-                &iv.c_b_n_next,
-                &c_g_n,
-                &iv.force.at(fix.tau_in),
-            );
-            self.noise_estimator.start(start);
+        if accepted && self.cfg.estimate_accel_noise {
+            s.start_noise_probe(&fix, iv, &mut self.noise_estimator);
         }
         self.stats.fixes_accepted += 1;
         if occluded || !accepted {
@@ -1383,6 +1428,7 @@ impl Engine {
             self.solution = None;
             self.last_fix = None;
             self.stats.resets += 1;
+            self.observer.restarted(node.t, None, None);
             return FusedState {
                 since_fix_ns: None,
                 ..invalid

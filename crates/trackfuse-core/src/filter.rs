@@ -97,6 +97,80 @@ pub struct Weighed {
     model: FixModel,
 }
 
+impl Weighed {
+    /// The Kalman gain the update applies: `P H^T S^-1`, with the time
+    /// offset's row zeroed (a consider state) and the heading's while the
+    /// vehicle stands still.
+    #[inline]
+    pub fn gain(&self) -> SMatrix<f64, N, 3> {
+        let mut k: SMatrix<f64, N, 3> = self.pht * self.s_inv;
+        k.row_mut(TAU).fill(0.0);
+        if self.model.hold_heading {
+            k.row_mut(HEADING).fill(0.0);
+        }
+        k
+    }
+
+    /// The fix as a measurement: its model, `S^-1` and residual.
+    pub fn measurement(&self) -> FixMeasurement {
+        FixMeasurement {
+            model: self.model,
+            s_inv: self.s_inv,
+            residual: self.innovation.residual,
+            noise_var: self.r,
+        }
+    }
+}
+
+/// A fix as the smoother takes it: `H` (by its blocks), the inverse of the
+/// innovation covariance `S = H P H^T + R`, and the residual `z - h(x)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FixMeasurement {
+    pub model: FixModel,
+    pub s_inv: Matrix3<f64>,
+    pub residual: Vector3<f64>,
+    /// The fix's own noise variance per axis, m^2.
+    pub noise_var: Vector3<f64>,
+}
+
+/// The transition matrix of one covariance step over `d` seconds, by its
+/// blocks: `Phi = I` but for `Phi[p, v] = d I`, `Phi[v, (b, psi)] = g`
+/// and the attitude error's decay on its diagonal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transition {
+    pub d: f64,
+    pub g: SMatrix<f64, 3, 6>,
+    pub tilt_decay: f64,
+    pub heading_decay: f64,
+}
+
+impl Transition {
+    /// No step at all.
+    pub fn identity() -> Self {
+        Self {
+            d: 0.0,
+            g: SMatrix::zeros(),
+            tilt_decay: 1.0,
+            heading_decay: 1.0,
+        }
+    }
+
+    /// `Phi` as a dense matrix.
+    pub fn matrix(&self) -> Cov {
+        let mut phi = Cov::identity();
+        for i in 0..3 {
+            phi[(P + i, V + i)] = self.d;
+            for k in 0..6 {
+                phi[(V + i, B + k)] = self.g[(i, k)];
+            }
+        }
+        phi[(PSI, PSI)] = self.tilt_decay;
+        phi[(PSI + 1, PSI + 1)] = self.tilt_decay;
+        phi[(HEADING, HEADING)] = self.heading_decay;
+        phi
+    }
+}
+
 /// What the filter reports about one measurement update.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Innovation {
@@ -133,6 +207,18 @@ impl FixModel {
             h_tau: Vector3::zeros(),
             hold_heading: false,
         }
+    }
+
+    /// `H` as a dense 3 x N matrix.
+    pub fn matrix(&self) -> SMatrix<f64, 3, N> {
+        let mut h = SMatrix::<f64, 3, N>::zeros();
+        for i in 0..3 {
+            h[(i, P + i)] = 1.0;
+            h[(i, V + i)] = self.h_v;
+            h[(i, TAU)] = self.h_tau[i];
+        }
+        h.fixed_view_mut::<3, 3>(0, PSI).copy_from(&self.lever_cols);
+        h
     }
 
     /// `P H^T` (N x 3): whole columns, contiguous in nalgebra's
@@ -251,6 +337,9 @@ impl ErrorStateFilter {
     /// attitude in n, `f_g` the specific force in g, `sample_interval` the
     /// AHRS interval the step belongs to (the attitude white noise is per
     /// sample).
+    ///
+    /// Returns the transition it applied (the identity for `d <= 0`, which
+    /// changes nothing), for the smoother (`crate::smoother`).
     #[inline]
     pub fn propagate(
         &mut self,
@@ -259,9 +348,9 @@ impl ErrorStateFilter {
         c_g_n: &Matrix3<f64>,
         f_g: &Vector3<f64>,
         sample_interval: f64,
-    ) {
+    ) -> Transition {
         if d <= 0.0 {
-            return;
+            return Transition::identity();
         }
         let decay = Decay {
             tilt: decay_factor(d / self.noise.tilt_time),
@@ -292,6 +381,12 @@ impl ErrorStateFilter {
         next[(HEADING, HEADING)] +=
             nm.heading_sigma.powi(2) * (1.0 - decay.heading * decay.heading);
         next[(TAU, TAU)] += self.time_offset.walk.powi(2) * d;
+        Transition {
+            d,
+            g,
+            tilt_decay: decay.tilt,
+            heading_decay: decay.heading,
+        }
     }
 
     /// The 3x6 block of `Phi - I` that maps bias and attitude errors into
@@ -399,11 +494,7 @@ impl ErrorStateFilter {
         // from `crate::time_offset`, never from a fix's update (its gain row
         // is zero), but its uncertainty widens every prediction and builds
         // the correlations that carry it into dead reckoning.
-        let mut k: SMatrix<f64, N, 3> = w.pht * w.s_inv;
-        k.row_mut(TAU).fill(0.0);
-        if w.model.hold_heading {
-            k.row_mut(HEADING).fill(0.0);
-        }
+        let k = w.gain();
         // P+ = P - K (P H^T)^T, then the upper triangle mirrored onto the
         // lower, so that it stays exactly symmetric at half the work of
         // the Joseph form. For an optimal gain this is the Joseph form's
@@ -651,18 +742,6 @@ mod tests {
         a * a.transpose() + Cov::identity() * 0.1
     }
 
-    fn dense_h(model: &FixModel) -> SMatrix<f64, 3, N> {
-        let mut h = SMatrix::<f64, 3, N>::zeros();
-        h.fixed_view_mut::<3, 3>(0, P)
-            .copy_from(&Matrix3::identity());
-        h.fixed_view_mut::<3, 3>(0, V)
-            .copy_from(&(Matrix3::identity() * model.h_v));
-        h.fixed_view_mut::<3, 3>(0, PSI)
-            .copy_from(&model.lever_cols);
-        h.fixed_view_mut::<3, 1>(0, TAU).copy_from(&model.h_tau);
-        h
-    }
-
     #[test]
     fn the_attitude_correction_is_an_exact_rotation() {
         let mut f = ErrorStateFilter::new(
@@ -733,8 +812,10 @@ mod tests {
         dense[(HEADING, HEADING)] += n.heading_sigma.powi(2) * (1.0 - decay_h * decay_h);
         dense[(TAU, TAU)] += 1e-12 * d;
         let psi_before = f.psi;
-        f.propagate(d, &c_b_n, &c_g_n, &f_g, h);
+        let step = f.propagate(d, &c_b_n, &c_g_n, &f_g, h);
         assert!((f.cov - dense).amax() < 1e-12, "{}", (f.cov - dense).amax());
+        // What it returns for the smoother is the same Phi.
+        assert!((step.matrix() - phi).amax() < 1e-15);
         // The estimate is held; only its covariance follows the model.
         assert_eq!(f.psi, psi_before);
     }
@@ -753,7 +834,7 @@ mod tests {
             h_tau: Vector3::zeros(),
             hold_heading: false,
         };
-        let h = dense_h(&model);
+        let h = model.matrix();
         let r = Vector3::repeat(0.3);
         let p0 = f.cov;
         let s = h * p0 * h.transpose() + Matrix3::from_diagonal(&r);
@@ -776,7 +857,7 @@ mod tests {
         f.cov = random_spd(5);
         let c_g_n = Euler::from_deg(10.0, 0.5, -1.0).c_g_b();
         let l = ErrorStateFilter::lever_columns(&c_g_n, &Vector3::new(0.3, 0.1, 0.9));
-        let h = dense_h(&FixModel::position_only(l));
+        let h = FixModel::position_only(l).matrix();
         let dense = h * f.cov * h.transpose();
         assert!((f.reflector_cov(&l) - dense).amax() < 1e-12);
         assert!((f.reflector_var(&l) - dense.diagonal()).amax() < 1e-12);
@@ -794,7 +875,7 @@ mod tests {
             h_tau: Vector3::new(-1.2, 0.4, 0.01),
             hold_heading: false,
         };
-        let h = dense_h(&model);
+        let h = model.matrix();
         let r = Vector3::repeat(0.3);
         let p0 = f.cov;
         let s = h * p0 * h.transpose() + Matrix3::from_diagonal(&r);

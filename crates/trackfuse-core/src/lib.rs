@@ -26,5 +26,7 @@ pub mod noise_estimate;
 pub mod rewind;
 pub mod rng;
 pub mod samples;
+pub mod smoother;
+pub mod steps;
 pub mod time;
 pub mod time_offset;

@@ -1,0 +1,586 @@
+//! Fixed-interval smoothing of dead reckoning (`trackfuse replay
+//! --smooth`): a position inside an occlusion tied to the fixes after it
+//! as well as to those before it.
+//!
+//! The forward engine dead-reckons through an occlusion with the
+//! error-state filter's covariance growing; the first fix after it
+//! measures how far dead reckoning drifted. Looking back, the smoother
+//! spreads that correction over the occlusion as the covariance says the
+//! error grew: a modified Bryson-Frazier smoother (Bierman, *Factorization
+//! Methods for Discrete Sequential Estimation*, 1977, ch. VIII), the
+//! Rauch-Tung-Striebel smoother's result without inverting a covariance.
+//! Going backwards from the end of a span with the adjoint `lambda` and its
+//! information `Lambda` (both zero there):
+//!
+//! ```text
+//! at a fix        lambda <- H^T S^-1 y + (I - K H)^T lambda
+//!                 Lambda <- H^T S^-1 H + (I - K H)^T Lambda (I - K H)
+//! at a step Phi   lambda <- Phi^T lambda,  Lambda <- Phi^T Lambda Phi
+//! smoothed        dx = P lambda,  P_s = P - P Lambda P
+//! ```
+//!
+//! with `P` the forward covariance after each step, `y`, `S`, `H` and `K`
+//! what the forward filter had at each fix. `dx` is the error-state
+//! correction of the forward solution (position, velocity, and the
+//! attitude error that moves the reflector through the lever arm).
+//!
+//! Streaming, in bounded memory: rows pass through at once while the beam
+//! is visible. An occlusion (a run of `dead_reckoning` rows) is held with
+//! the covariance steps since the fix before it; after the reacquisition
+//! the steps of [`SMOOTHING_TAIL_S`] more of tracking are taken in (their
+//! fixes pin down the velocity and heading at the occlusion's end), then
+//! the backward pass runs over the span and the rows go out in order. An
+//! occlusion is at most `fusion.max_dead_reckoning_s` long (the output
+//! turns `invalid` then), so that is what the memory is bounded by, not
+//! the recording's length.
+//!
+//! Rows are smoothed only inside occlusions that end in a reacquisition.
+//! `tracker` rows are the fixes themselves and stay as they are; an
+//! occlusion that ends `invalid` (no fix within the cap), at the end of the
+//! recording, or in a restart that could not weigh its fix is left as the
+//! forward filter had it ([`SmoothingStats`] counts them).
+
+use crate::filter::{
+    Cov, ErrorStateFilter, ErrorVector, FixMeasurement, N, P, PSI, TAU, Transition, V, Weighed,
+};
+use crate::fused::{FusedState, Mode};
+use crate::steps::StepObserver;
+use crate::time::Timestamp;
+use nalgebra::{Matrix3, SMatrix, Vector3};
+
+/// How long after a reacquisition the backward pass starts, s: the fixes
+/// of this much tracking after an occlusion take part in smoothing it.
+pub const SMOOTHING_TAIL_S: f64 = 2.0;
+
+/// A fix of the tail takes part in the backward pass only while its
+/// normalised innovation squared is within this: chi-square with 3 degrees
+/// of freedom at 99.9 % ([`crate::engine::NIS_BUCKET_BOUNDS`]'s last).
+pub const CONSISTENT_NIS: f64 = 16.266;
+
+/// Whether a fix after the reacquisition may take part in the backward
+/// pass: its innovation is consistent ([`CONSISTENT_NIS`]), what the time
+/// offset's uncertainty adds to it (the reflector's velocity times the
+/// offset's sigma) is no more than the fix's own noise, and the filter
+/// took it with its optimal gain.
+///
+/// The recursion is exact only for optimal gains. A fix taken while the
+/// vehicle stands has its heading gain zeroed by the filter
+/// (`FixModel::hold_heading`): through a run of them, with a heading off
+/// by degrees, the backward pass claimed more than the covariance allows
+/// (smoothed variances below zero) and moved a simulated occlusion by
+/// decimetres.
+///
+/// The time offset is the same for every fix, and the filter holds it as
+/// a consider state (`crate::filter`): its uncertainty is in each fix's
+/// `S`, as if independent from fix to fix. While it is large (the offset
+/// still settling, the vehicle moving), consecutive fixes share an error
+/// of up to a millimetre that the backward pass would add up over the
+/// tail as information it is not: a few hundred fixes of it pulled a
+/// simulated occlusion by decimetres. The reacquisition itself always
+/// counts (one fix, its noise honestly stated).
+fn independent_enough(fix: &Weighed, cov: &Cov) -> bool {
+    let m = fix.measurement();
+    let offset_var = m.model.h_tau.norm_squared() * cov[(TAU, TAU)].max(0.0);
+    fix.innovation.d2 <= CONSISTENT_NIS && offset_var <= m.noise_var.min() && !m.model.hold_heading
+}
+
+/// Covariance steps held at most (a guard: an occlusion ends at
+/// `fusion.max_dead_reckoning_s`, 100 steps a second, long before this).
+pub const MAX_HELD_STEPS: usize = 1 << 20;
+
+/// What became of one output row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RowFate {
+    /// Outside an occlusion: as the forward filter had it.
+    Passed,
+    /// Inside an occlusion that ended in a reacquisition: smoothed.
+    Smoothed,
+    /// Inside an occlusion that could not be smoothed: as the forward
+    /// filter had it.
+    ForwardOnly,
+}
+
+/// One output row, forward and smoothed (the same but in a smoothed
+/// occlusion).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SmoothedRow {
+    pub forward: FusedState,
+    pub smoothed: FusedState,
+    pub fate: RowFate,
+}
+
+/// What smoothing did over a recording.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SmoothingStats {
+    /// Occlusions that ended in a reacquisition and were smoothed.
+    pub smoothed: u64,
+    /// Occlusions left forward-only: they ended `invalid` (no fix within
+    /// `fusion.max_dead_reckoning_s`), at the end of the recording, or in
+    /// a restart without a weighed fix.
+    pub ended_invalid: u64,
+    pub ended_unfinished: u64,
+    pub ended_restart: u64,
+    /// Each smoothed occlusion's largest horizontal correction, m.
+    pub worst_corrections_m: Vec<f64>,
+    /// Rows smoothed.
+    pub rows_smoothed: u64,
+}
+
+impl SmoothingStats {
+    /// Occlusions left as the forward filter had them.
+    pub fn forward_only(&self) -> u64 {
+        self.ended_invalid + self.ended_unfinished + self.ended_restart
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+#[allow(
+    clippy::large_enum_variant,
+    reason = "held beside a 13x13 covariance, which dwarfs the difference"
+)]
+enum StepKind {
+    Propagated(Transition),
+    Updated {
+        fix: FixMeasurement,
+        gain: SMatrix<f64, N, 3>,
+    },
+    /// The span ends here: the solution restarted, or a fix the
+    /// recursion cannot go back through. With a fix weighed against the
+    /// prediction before it, that fix is the span's last measurement.
+    /// (As a span's first step: where the next occlusion's span starts.)
+    Ended(Option<FixMeasurement>),
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Step {
+    t: Timestamp,
+    kind: StepKind,
+    /// The covariance after the step (`None`: the solution was dropped).
+    cov: Option<Cov>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct HeldRow {
+    state: FusedState,
+    /// What goes out for it, once decided.
+    out: SmoothedRow,
+    /// Steps recorded before the row: it lies between step
+    /// `steps_before - 1` and step `steps_before`.
+    steps_before: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Phase {
+    /// The beam is visible: rows go out at once.
+    Passing,
+    /// Inside an occlusion.
+    Occluded,
+    /// Reacquired; taking in the fixes until `until`.
+    Tail { until: Timestamp },
+}
+
+/// The smoother: a [`StepObserver`] of the replay's engine, fed every
+/// output row with [`Smoother::push_row`].
+#[derive(Debug, Clone)]
+pub struct Smoother {
+    c_g_n: Matrix3<f64>,
+    lever_arm_b: Vector3<f64>,
+    tail_ns: i64,
+    steps: Vec<Step>,
+    rows: Vec<HeldRow>,
+    phase: Phase,
+    /// `rows[..decided]` are decided and go out next.
+    decided: usize,
+    stats: SmoothingStats,
+}
+
+impl StepObserver for Smoother {
+    fn propagated(&mut self, t: Timestamp, step: &Transition, cov: &Cov) {
+        self.hold(Step {
+            t,
+            kind: StepKind::Propagated(*step),
+            cov: Some(without_time_offset(cov)),
+        });
+    }
+
+    fn updated(&mut self, t: Timestamp, fix: &Weighed, cov: &Cov) {
+        let update = Step {
+            t,
+            kind: StepKind::Updated {
+                fix: fix.measurement(),
+                gain: fix.gain(),
+            },
+            cov: Some(without_time_offset(cov)),
+        };
+        match self.phase {
+            // Only the steps since the last fix can start an occlusion.
+            Phase::Passing => self.steps.clear(),
+            Phase::Occluded => {
+                self.phase = Phase::Tail {
+                    until: Timestamp(t.0.saturating_add(self.tail_ns)),
+                };
+            }
+            Phase::Tail { .. } if !independent_enough(fix, cov) => {
+                // The fixes from here on would be weighed as far more than
+                // they are; the span ends before this one.
+                self.smooth_held();
+                self.steps.clear();
+            }
+            Phase::Tail { .. } => {}
+        }
+        self.hold(update);
+    }
+
+    fn restarted(&mut self, t: Timestamp, fix: Option<&Weighed>, cov: Option<&Cov>) {
+        let fix = fix.map(Weighed::measurement);
+        match self.phase {
+            Phase::Passing => {}
+            Phase::Occluded if fix.is_some() => {
+                // Reacquired by a reset: the fix weighed against the
+                // prediction is the occlusion's last measurement.
+                self.steps.push(Step {
+                    t,
+                    kind: StepKind::Ended(fix),
+                    cov: None,
+                });
+                self.smooth_held();
+            }
+            Phase::Occluded => self.leave_forward_only(Ending::Restart),
+            Phase::Tail { .. } => self.smooth_held(),
+        }
+        // The new solution's covariance starts the next span.
+        self.steps.clear();
+        self.steps.push(Step {
+            t,
+            kind: StepKind::Ended(None),
+            cov: cov.map(without_time_offset),
+        });
+    }
+}
+
+/// Why an occlusion is left forward-only.
+#[derive(Debug, Clone, Copy)]
+enum Ending {
+    Invalid,
+    Unfinished,
+    Restart,
+}
+
+impl Smoother {
+    /// A smoother for an engine with alignment `c_g_n` and lever arm
+    /// `lever_arm_b` (m, in b), taking in `tail_s` of tracking after each
+    /// reacquisition ([`SMOOTHING_TAIL_S`]).
+    pub fn new(c_g_n: Matrix3<f64>, lever_arm_b: Vector3<f64>, tail_s: f64) -> Self {
+        Self {
+            c_g_n,
+            lever_arm_b,
+            tail_ns: (tail_s.max(0.0) * 1e9) as i64,
+            steps: Vec::new(),
+            rows: Vec::new(),
+            phase: Phase::Passing,
+            decided: 0,
+            stats: SmoothingStats::default(),
+        }
+    }
+
+    pub fn stats(&self) -> &SmoothingStats {
+        &self.stats
+    }
+
+    /// Rows held now (for the memory bound's tests).
+    pub fn held(&self) -> (usize, usize) {
+        (self.rows.len(), self.steps.len())
+    }
+
+    fn hold(&mut self, step: Step) {
+        if self.steps.len() >= MAX_HELD_STEPS {
+            // Never reached through the engine (an occlusion ends at the
+            // dead-reckoning cap); kept so that no input can grow it.
+            self.leave_forward_only(Ending::Unfinished);
+            self.steps.clear();
+        }
+        self.steps.push(step);
+    }
+
+    /// Takes the engine's output row `state` (after the engine's steps up
+    /// to it were observed) and hands every row that is ready to `emit`,
+    /// in order.
+    pub fn push_row(&mut self, state: &FusedState, mut emit: impl FnMut(&SmoothedRow)) {
+        let row = HeldRow {
+            state: *state,
+            out: passed(state),
+            steps_before: self.steps.len(),
+        };
+        match (self.phase, state.mode) {
+            (Phase::Passing, Mode::DeadReckoning) => {
+                self.phase = Phase::Occluded;
+                self.rows.push(row);
+            }
+            (Phase::Passing, _) if self.rows.is_empty() => emit(&row.out),
+            (Phase::Passing, _) => {
+                self.rows.push(row);
+                self.decided = self.rows.len();
+            }
+            (Phase::Occluded, Mode::DeadReckoning) => self.rows.push(row),
+            (Phase::Occluded, _) => {
+                // `invalid`: no fix within the cap. (A `tracker` row comes
+                // only after an update, which ends the occlusion first.)
+                self.rows.push(row);
+                self.leave_forward_only(Ending::Invalid);
+            }
+            (Phase::Tail { until }, mode) => {
+                if mode == Mode::DeadReckoning {
+                    // The next occlusion began within the tail.
+                    self.smooth_held();
+                    self.phase = Phase::Occluded;
+                    self.rows.push(HeldRow {
+                        steps_before: self.steps.len(),
+                        ..row
+                    });
+                } else {
+                    self.rows.push(row);
+                    if mode == Mode::Invalid || state.t >= until {
+                        self.smooth_held();
+                    }
+                }
+            }
+        }
+        self.emit_ready(&mut emit);
+    }
+
+    /// The end of the recording: what is still held goes out (an
+    /// occlusion without a reacquisition forward-only).
+    pub fn finish(&mut self, mut emit: impl FnMut(&SmoothedRow)) {
+        match self.phase {
+            Phase::Passing => {}
+            Phase::Occluded => self.leave_forward_only(Ending::Unfinished),
+            Phase::Tail { .. } => self.smooth_held(),
+        }
+        self.emit_ready(&mut emit);
+    }
+
+    /// Hands out the rows decided so far (the front of `rows`).
+    fn emit_ready(&mut self, emit: &mut impl FnMut(&SmoothedRow)) {
+        for r in self.rows.drain(..self.decided) {
+            emit(&r.out);
+        }
+        self.decided = 0;
+    }
+
+    /// Every held row undecided so far goes out as the forward filter had
+    /// it; the occlusion is counted as left forward-only.
+    fn leave_forward_only(&mut self, why: Ending) {
+        match why {
+            Ending::Invalid => self.stats.ended_invalid += 1,
+            Ending::Unfinished => self.stats.ended_unfinished += 1,
+            Ending::Restart => self.stats.ended_restart += 1,
+        }
+        for r in &mut self.rows[self.decided..] {
+            r.out.fate = if r.state.mode == Mode::DeadReckoning {
+                RowFate::ForwardOnly
+            } else {
+                RowFate::Passed
+            };
+        }
+        self.decided = self.rows.len();
+        self.phase = Phase::Passing;
+        self.keep_steps_since_last_fix();
+    }
+
+    /// The backward pass over the held steps, from the last one (the end
+    /// of the tail, or a restart from a weighed fix) to the first (the fix
+    /// before the occlusion); smooths the occlusion's rows.
+    fn smooth_held(&mut self) {
+        let mut adjoint = Backward::new();
+        let mut worst = 0.0f64;
+        let mut r = self.rows.len();
+        // The smoothed correction at the step after the rows being done.
+        let mut later: Option<(Timestamp, ErrorVector)> = None;
+        for j in (0..self.steps.len()).rev() {
+            let step = self.steps[j];
+            let terminal = j + 1 == self.steps.len();
+            let dx = match (step.kind, step.cov) {
+                // After the span's end: the rows before it are done with
+                // the steps before it.
+                (StepKind::Ended(_), _) if terminal => None,
+                (_, None) => None,
+                (_, Some(cov)) => Some(cov * adjoint.lambda),
+            };
+            while r > self.decided && self.rows[r - 1].steps_before > j {
+                r -= 1;
+                let row = &mut self.rows[r];
+                if row.state.mode != Mode::DeadReckoning {
+                    row.out.fate = RowFate::Passed;
+                    continue;
+                }
+                match (dx, step.cov) {
+                    (Some(dx_j), Some(cov)) => {
+                        let dx_row = interpolate(step.t, dx_j, later, row.state.t);
+                        row.out = smoothed_row(
+                            &row.state,
+                            &dx_row,
+                            &cov,
+                            &adjoint.info,
+                            &self.c_g_n,
+                            &self.lever_arm_b,
+                        );
+                        let h = row.out.smoothed.position - row.state.position;
+                        worst = worst.max(h.x.hypot(h.y));
+                        self.stats.rows_smoothed += 1;
+                    }
+                    _ => row.out.fate = RowFate::ForwardOnly,
+                }
+            }
+            later = dx.map(|d| (step.t, d));
+            match step.kind {
+                StepKind::Propagated(tr) => adjoint.through_step(&tr),
+                StepKind::Updated { fix, gain } => adjoint.through_fix(&fix, Some(&gain)),
+                StepKind::Ended(Some(fix)) if terminal => adjoint.through_fix(&fix, None),
+                // The start of the held span.
+                StepKind::Ended(_) => break,
+            }
+        }
+        for row in &mut self.rows[self.decided..r] {
+            // Before the first held step (cannot happen: the span starts
+            // at the fix before the occlusion); forward-only.
+            row.out.fate = if row.state.mode == Mode::DeadReckoning {
+                RowFate::ForwardOnly
+            } else {
+                RowFate::Passed
+            };
+        }
+        self.stats.smoothed += 1;
+        self.stats.worst_corrections_m.push(worst);
+        self.decided = self.rows.len();
+        self.phase = Phase::Passing;
+        self.keep_steps_since_last_fix();
+    }
+
+    /// Drops the held steps before the last fix or restart: only the steps
+    /// since can start the next occlusion.
+    fn keep_steps_since_last_fix(&mut self) {
+        let last = self
+            .steps
+            .iter()
+            .rposition(|s| !matches!(s.kind, StepKind::Propagated(_)));
+        match last {
+            Some(i) => {
+                self.steps.drain(..i);
+            }
+            None => self.steps.clear(),
+        }
+    }
+}
+
+/// The backward recursion's adjoint `lambda` and its information `Lambda`.
+struct Backward {
+    lambda: ErrorVector,
+    info: Cov,
+}
+
+impl Backward {
+    fn new() -> Self {
+        Self {
+            lambda: ErrorVector::zeros(),
+            info: Cov::zeros(),
+        }
+    }
+
+    /// Back through a covariance step: `Phi^T lambda`, `Phi^T Lambda Phi`.
+    fn through_step(&mut self, tr: &Transition) {
+        let phi = tr.matrix();
+        self.lambda = phi.transpose() * self.lambda;
+        self.info = phi.transpose() * self.info * phi;
+    }
+
+    /// Back through a fix with gain `gain` (`None`: the fix ends the span,
+    /// nothing after it counts). The time offset is a consider state of
+    /// the filter, never updated by a fix, and it is not smoothed either:
+    /// its column of `H` is left out (its uncertainty stays in `S`).
+    fn through_fix(&mut self, fix: &FixMeasurement, gain: Option<&SMatrix<f64, N, 3>>) {
+        let mut h = fix.model.matrix();
+        h.column_mut(TAU).fill(0.0);
+        let hts = h.transpose() * fix.s_inv;
+        let own = hts * h;
+        match gain {
+            Some(k) => {
+                let a = Cov::identity() - k * h;
+                self.lambda = hts * fix.residual + a.transpose() * self.lambda;
+                self.info = own + a.transpose() * self.info * a;
+            }
+            None => {
+                self.lambda = hts * fix.residual;
+                self.info = own;
+            }
+        }
+    }
+}
+
+/// The correction at a row at `t`, between the step at `t_j` and the one
+/// after it: linear in time between their corrections.
+fn interpolate(
+    t_j: Timestamp,
+    dx_j: ErrorVector,
+    later: Option<(Timestamp, ErrorVector)>,
+    t: Timestamp,
+) -> ErrorVector {
+    match later {
+        Some((t_next, dx_next)) if t_next > t_j => {
+            let w = (t.secs_since(t_j) / t_next.secs_since(t_j)).clamp(0.0, 1.0);
+            dx_j + (dx_next - dx_j) * w
+        }
+        _ => dx_j,
+    }
+}
+
+/// A dead-reckoned row corrected by `dx`, with the smoothed covariance
+/// `cov - cov Lambda cov` as its sigma.
+fn smoothed_row(
+    state: &FusedState,
+    dx: &ErrorVector,
+    cov: &Cov,
+    info: &Cov,
+    c_g_n: &Matrix3<f64>,
+    lever_arm_b: &Vector3<f64>,
+) -> SmoothedRow {
+    // The lever arm in g as the row's (corrected) attitude has it.
+    let lever_g = c_g_n.transpose() * state.c_b_n * lever_arm_b;
+    let cols = ErrorStateFilter::lever_columns(c_g_n, &lever_g);
+    // H of the reflector position: [I, 0, 0, L, 0].
+    let mut m: SMatrix<f64, 3, N> = cov.fixed_rows::<3>(P).into_owned();
+    m += cols * cov.fixed_rows::<3>(PSI);
+    let forward_cov = m.fixed_columns::<3>(P) + m.fixed_columns::<3>(PSI) * cols.transpose();
+    let removed = m * info * m.transpose();
+    let mut smoothed = *state;
+    smoothed.position += dx.fixed_rows::<3>(P) + cols * dx.fixed_rows::<3>(PSI);
+    smoothed.velocity += dx.fixed_rows::<3>(V);
+    for a in 0..3 {
+        let var = forward_cov[(a, a)] - removed[(a, a)];
+        // Rounding can take a variance the fixes pinned down below zero:
+        // the forward one is then the honest bound.
+        if var > 0.0 && var.is_finite() {
+            smoothed.sigma[a] = var.sqrt();
+        }
+    }
+    SmoothedRow {
+        forward: *state,
+        smoothed,
+        fate: RowFate::Smoothed,
+    }
+}
+
+/// `cov` without the time offset's row and column.
+fn without_time_offset(cov: &Cov) -> Cov {
+    let mut c = *cov;
+    c.row_mut(TAU).fill(0.0);
+    c.column_mut(TAU).fill(0.0);
+    c
+}
+
+fn passed(state: &FusedState) -> SmoothedRow {
+    SmoothedRow {
+        forward: *state,
+        smoothed: *state,
+        fate: RowFate::Passed,
+    }
+}
