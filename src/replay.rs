@@ -14,7 +14,7 @@ use trackfuse_core::engine::{
     Engine, EngineStats, Estimates, MAX_FIX_RANGE_M, MAX_SPECIFIC_FORCE, Refused,
 };
 use trackfuse_core::fused::{FusedState, Mode};
-use trackfuse_core::smoother::{RowFate, SmoothedRow, SmoothingStats};
+use trackfuse_core::smoother::{RowFate, SmoothedRow, Smoother, SmoothingStats};
 use trackfuse_core::steps::StepObserver;
 use trackfuse_core::time::Timestamp;
 
@@ -438,6 +438,44 @@ pub fn replay<RA: BufRead, RT: BufRead, W: Write>(
         },
         |_, e| Err(CliError::Input(vec![e])),
     )
+}
+
+/// [`replay_rows`] through the smoother: `engine`'s observer holds each
+/// occlusion until it is smoothed, and every row goes out (to `out`, then
+/// to `observe`) in order, smoothed or as it was; the rows still held at
+/// the end of the input go out too.
+pub fn replay_smoothed<RA: BufRead, RT: BufRead, W: Write>(
+    engine: &mut Engine<Smoother>,
+    ahrs: &mut AhrsReader<RA>,
+    tracker: &mut TrackerReader<RT>,
+    out: &mut OutputWriter<W>,
+    mut observe: impl FnMut(&SmoothedRow),
+    on_refused: impl FnMut(RefusedKind, InputError) -> Result<(), CliError>,
+) -> Result<(), CliError> {
+    let mut deliver =
+        |row: &SmoothedRow, out: &mut OutputWriter<W>, written: &mut Result<(), CliError>| {
+            if written.is_ok() {
+                *written = write_row(out, &row.smoothed);
+            }
+            observe(row);
+        };
+    replay_rows(
+        engine,
+        ahrs,
+        tracker,
+        out,
+        |smoother, state, out| {
+            let mut written = Ok(());
+            smoother.push_row(state, |row| deliver(row, out, &mut written));
+            written
+        },
+        on_refused,
+    )?;
+    let mut written = Ok(());
+    engine
+        .observer_mut()
+        .finish(|row| deliver(row, out, &mut written));
+    written
 }
 
 /// Writes one row of OUT.csv.

@@ -1,6 +1,8 @@
 //! Accuracy targets of the navigation core, on simulated data with known
 //! truth. Each test prints the figures it measures (run with --nocapture).
 
+#[path = "accuracy/smoothing.rs"]
+mod smoothing;
 mod support;
 
 use nalgebra::Vector3;

@@ -239,3 +239,114 @@ fn bad_configs_are_errors_with_line_and_column() {
     assert!(o.status.success(), "{}", stderr(&o));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The mode column of an OUT.csv, and its header.
+fn modes_and_header(path: &Path) -> (Vec<String>, String) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header = lines.next().unwrap().to_string();
+    let modes = lines
+        .map(|l| l.split(',').nth(1).unwrap().to_string())
+        .collect();
+    (modes, header)
+}
+
+#[test]
+fn replay_smooth_keeps_the_output_format_and_says_what_it_changed() {
+    let dir = scratch("smooth");
+    let rec = dir.join("rec");
+    let o = trackfuse(&[
+        "simulate",
+        "--scenario",
+        "demo",
+        "--out",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let p = |f: &str| rec.join(f).to_str().unwrap().to_string();
+    let forward = dir.join("forward.csv");
+    let smoothed = dir.join("smoothed.csv");
+    let svg = dir.join("smoothed.svg");
+    let o = replay(&p("config.toml"), &p("A.csv"), &p("T.csv"), &forward, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = replay(
+        &p("config.toml"),
+        &p("A.csv"),
+        &p("T.csv"),
+        &smoothed,
+        &[
+            "--smooth",
+            "--truth",
+            &p("truth.csv"),
+            "--plot",
+            svg.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        summary.contains("smoothing: 3 occlusions smoothed"),
+        "{summary}"
+    );
+    assert!(
+        summary.contains("against truth in smoothed occlusions"),
+        "{summary}"
+    );
+    // Same columns, same rows, same modes; only dead-reckoned rows differ.
+    let (f_modes, f_header) = modes_and_header(&forward);
+    let (s_modes, s_header) = modes_and_header(&smoothed);
+    assert_eq!((f_header, &f_modes), (s_header, &s_modes));
+    let f = std::fs::read_to_string(&forward).unwrap();
+    let s = std::fs::read_to_string(&smoothed).unwrap();
+    let mut changed = 0;
+    for ((a, b), mode) in f.lines().skip(1).zip(s.lines().skip(1)).zip(&f_modes) {
+        if a != b {
+            assert_eq!(mode, "dead_reckoning", "{a} / {b}");
+            changed += 1;
+        }
+    }
+    assert!(changed > 1000, "{changed} rows smoothed");
+    let svg = std::fs::read_to_string(&svg).unwrap();
+    assert!(svg.contains("before smoothing") && svg.contains("(smoothed)"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn replay_smooth_without_a_reacquisition_writes_the_forward_output() {
+    let dir = scratch("smooth-nothing");
+    let rec = dir.join("rec");
+    let o = trackfuse(&[
+        "simulate",
+        "--scenario",
+        "visible",
+        "--out",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let p = |f: &str| rec.join(f).to_str().unwrap().to_string();
+    let forward = dir.join("forward.csv");
+    let smoothed = dir.join("smoothed.csv");
+    assert!(
+        replay(&p("config.toml"), &p("A.csv"), &p("T.csv"), &forward, &[])
+            .status
+            .success()
+    );
+    let o = replay(
+        &p("config.toml"),
+        &p("A.csv"),
+        &p("T.csv"),
+        &smoothed,
+        &["--smooth"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("nothing to smooth"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    assert_eq!(
+        std::fs::read(&forward).unwrap(),
+        std::fs::read(&smoothed).unwrap()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,9 +1,12 @@
-//! `trackfuse replay --config FILE --ahrs A.csv --tracker T.csv --output OUT.csv`.
+//! `trackfuse replay --config FILE --ahrs A.csv --tracker T.csv --output OUT.csv
+//! [--smooth] [--truth truth.csv] [--plot P.svg]`.
 
 use crate::error::CliError;
 use crate::files::{AhrsReader, OutputWriter, TrackerReader, TruthReader, TruthRow};
 use crate::plot::{PlotDecimator, PlotPoint, write_replay_plot};
-use crate::replay::{RefusedKind, RefusedRows, ReplaySummary, replay_rows, write_row};
+use crate::replay::{
+    RefusedKind, RefusedRows, ReplaySummary, replay_rows, replay_smoothed, write_row,
+};
 use anyhow::Context;
 use std::fs::File;
 use std::io::BufReader;
@@ -166,31 +169,14 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
             SMOOTHING_TAIL_S,
         );
         let mut engine = Engine::with_observer(engine_config, smoother);
-        replay_rows(
+        replay_smoothed(
             &mut engine,
             &mut ahrs,
             &mut tracker,
             &mut out,
-            |smoother, state, out| {
-                let mut written = Ok(());
-                smoother.push_row(state, |row| {
-                    if written.is_ok() {
-                        written = write_row(out, &row.smoothed);
-                    }
-                    observers.row(row);
-                });
-                written
-            },
+            |row| observers.row(row),
             on_refused,
         )?;
-        let mut written = Ok(());
-        engine.observer_mut().finish(|row| {
-            if written.is_ok() {
-                written = write_row(&mut out, &row.smoothed);
-            }
-            observers.row(row);
-        });
-        written?;
         if let Some(s) = observers.summary.smoothing.as_mut() {
             s.finish(engine.observer().stats());
         }

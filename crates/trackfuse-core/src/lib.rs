@@ -4,9 +4,10 @@
 //! The fusion: [`samples`] in (an AHRS sample, a tracker report), [`engine`]
 //! (modes, gating, resets around the error-state [`filter`], with
 //! [`mechanization`] on the [`earth`] model), [`fused`] states out;
-//! [`rewind`] applies late fixes, [`time_offset`] and [`noise_estimate`]
-//! find what the installation does not state, [`ahrs_silent`] decides what
-//! goes out while the AHRS is silent. Around it: [`conventions`] (frames,
+//! [`rewind`] applies late fixes, [`smoother`] looks back over an
+//! occlusion offline (through the engine's [`steps`]), [`time_offset`] and
+//! [`noise_estimate`] find what the installation does not state,
+//! [`ahrs_silent`] decides what goes out while the AHRS is silent. Around it: [`conventions`] (frames,
 //! eq. 7, rotations), [`mounting`], [`time`] (integer nanoseconds),
 //! [`clock`] (device time onto host time), [`calibration`] (C_t^b and
 //! C_g^n from turntable sessions) and [`rng`] (the simulators' and tests'

@@ -32,7 +32,9 @@
 //! the backward pass runs over the span and the rows go out in order. An
 //! occlusion is at most `fusion.max_dead_reckoning_s` long (the output
 //! turns `invalid` then), so that is what the memory is bounded by, not
-//! the recording's length.
+//! the recording's length. The held rows and steps are kept in two
+//! vectors that grow to the longest span and are reused after it: offline
+//! post-processing, not the daemon's per-sample path.
 //!
 //! Rows are smoothed only inside occlusions that end in a reacquisition.
 //! `tracker` rows are the fixes themselves and stay as they are; an
@@ -582,5 +584,161 @@ fn passed(state: &FusedState) -> SmoothedRow {
         forward: *state,
         smoothed: *state,
         fate: RowFate::Passed,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::Engine;
+    use crate::engine::tests::{level, test_config};
+    use crate::samples::TrackerReport;
+
+    /// What one run of the engine and the smoother gave.
+    struct Run {
+        forward: Vec<FusedState>,
+        rows: Vec<SmoothedRow>,
+        stats: SmoothingStats,
+        most_held_rows: usize,
+        fix: Vector3<f64>,
+    }
+
+    /// A vehicle standing at one place, 200 Hz AHRS, 100 Hz fixes but in
+    /// the `occluded` windows (ms); from `bias_from_ms` on, the
+    /// accelerometer reads 5 mm/s^2 more along x than the filter knows.
+    fn run(occluded: &[(i64, i64)], end_ms: i64, bias_from_ms: i64) -> Run {
+        let cfg = test_config();
+        let smoother = Smoother::new(cfg.c_g_n, cfg.lever_arm_b, SMOOTHING_TAIL_S);
+        let mut engine = Engine::with_observer(cfg, smoother);
+        let fix = Vector3::new(12.0, -3.0, 0.5);
+        let (mut forward, mut rows, mut most_held_rows) = (Vec::new(), Vec::new(), 0);
+        for t_ms in (0..end_ms).step_by(5) {
+            let visible = !occluded.iter().any(|&(a, b)| (a..b).contains(&t_ms));
+            if t_ms % 10 == 0 && visible {
+                engine
+                    .on_tracker(TrackerReport {
+                        t: Timestamp(t_ms * 1_000_000),
+                        position: Some(fix),
+                    })
+                    .unwrap();
+            }
+            let mut sample = level(t_ms);
+            if t_ms >= bias_from_ms {
+                sample.f_b.x += 0.005;
+            }
+            let state = engine.on_ahrs(sample).unwrap();
+            forward.push(state);
+            engine.observer_mut().push_row(&state, |r| rows.push(*r));
+            most_held_rows = most_held_rows.max(engine.observer().held().0);
+        }
+        engine.observer_mut().finish(|r| rows.push(*r));
+        Run {
+            forward,
+            stats: engine.observer().stats().clone(),
+            rows,
+            most_held_rows,
+            fix,
+        }
+    }
+
+    fn horizontal(v: Vector3<f64>) -> f64 {
+        v.x.hypot(v.y)
+    }
+
+    /// Every row goes out once, in order, its forward part as the engine
+    /// gave it; nothing but dead-reckoned rows changes.
+    fn assert_rows_kept(r: &Run) {
+        assert_eq!(r.rows.len(), r.forward.len());
+        for (row, f) in r.rows.iter().zip(&r.forward) {
+            assert_eq!(row.forward, *f);
+            if row.fate != RowFate::Smoothed {
+                assert_eq!(row.smoothed, *f);
+            }
+            assert_eq!(row.smoothed.mode, f.mode);
+            assert_eq!(row.smoothed.t, f.t);
+        }
+    }
+
+    #[test]
+    fn an_occlusion_is_tied_to_the_fix_after_it() {
+        let r = run(&[(5_000, 8_000)], 12_000, 5_000);
+        assert_rows_kept(&r);
+        assert_eq!(r.stats.smoothed, 1);
+        assert_eq!(r.stats.forward_only(), 0);
+        let dr: Vec<&SmoothedRow> = r
+            .rows
+            .iter()
+            .filter(|x| x.forward.mode == Mode::DeadReckoning)
+            .collect();
+        assert!(dr.len() > 500, "{} dead-reckoned rows", dr.len());
+        assert!(dr.iter().all(|x| x.fate == RowFate::Smoothed));
+        let last = dr.last().unwrap();
+        let forward_end = horizontal(last.forward.position - r.fix);
+        // Half the bias over 3 s squared: about 22 mm.
+        assert!(forward_end > 0.01, "forward error at the end {forward_end}");
+        let worst = dr
+            .iter()
+            .map(|x| horizontal(x.smoothed.position - r.fix))
+            .fold(0.0, f64::max);
+        assert!(
+            worst <= 0.25 * forward_end,
+            "smoothed worst {worst} against forward end {forward_end}"
+        );
+        // The smoothed sigma is never above the forward one, and honest
+        // about the error left.
+        for x in &dr {
+            for a in 0..2 {
+                assert!(x.smoothed.sigma[a] > 0.0);
+                assert!(x.smoothed.sigma[a] <= x.forward.sigma[a] * (1.0 + 1e-9));
+            }
+            let e = horizontal(x.smoothed.position - r.fix);
+            assert!(
+                e <= 5.0 * x.smoothed.sigma_horizontal(),
+                "{e} {:?}",
+                x.smoothed.sigma
+            );
+        }
+        assert_eq!(r.stats.rows_smoothed, dr.len() as u64);
+        assert_eq!(r.stats.worst_corrections_m.len(), 1);
+    }
+
+    #[test]
+    fn an_occlusion_past_the_dead_reckoning_cap_is_left_forward_only() {
+        // test_config: 10 s of dead reckoning at most.
+        let r = run(&[(2_000, 14_000)], 16_000, 2_000);
+        assert_rows_kept(&r);
+        assert!(r.rows.iter().any(|x| x.forward.mode == Mode::Invalid));
+        assert_eq!((r.stats.smoothed, r.stats.ended_invalid), (0, 1));
+        for x in r
+            .rows
+            .iter()
+            .filter(|x| x.forward.mode == Mode::DeadReckoning)
+        {
+            assert_eq!(x.fate, RowFate::ForwardOnly);
+        }
+    }
+
+    #[test]
+    fn an_occlusion_at_the_end_of_the_recording_is_left_forward_only() {
+        let r = run(&[(3_000, 6_000)], 5_000, 3_000);
+        assert_rows_kept(&r);
+        assert_eq!((r.stats.smoothed, r.stats.ended_unfinished), (0, 1));
+        assert!(r.rows.iter().all(|x| x.fate != RowFate::Smoothed));
+    }
+
+    #[test]
+    fn memory_is_bounded_by_the_occlusion_and_the_tail() {
+        // A minute with a 1 s occlusion every 6 s, one starting within the
+        // tail of another.
+        let mut windows: Vec<(i64, i64)> =
+            (1..10).map(|i| (i * 6_000, i * 6_000 + 1_000)).collect();
+        windows.push((56_000, 56_500));
+        let r = run(&windows, 60_000, 0);
+        assert_rows_kept(&r);
+        assert_eq!(r.stats.smoothed, 10);
+        // 1 s of occlusion, the 2 s tail and the timeout before the first
+        // dead-reckoned row, at 200 Hz, and a few rows of slack.
+        let bound = ((1.0 + SMOOTHING_TAIL_S + 0.1) * 200.0) as usize;
+        assert!(r.most_held_rows <= bound, "{} rows held", r.most_held_rows);
     }
 }
