@@ -43,7 +43,8 @@
 //! forward filter had it ([`SmoothingStats`] counts them).
 
 use crate::filter::{
-    Cov, ErrorStateFilter, ErrorVector, FixMeasurement, N, P, PSI, TAU, Transition, V, Weighed,
+    B, Cov, ErrorStateFilter, ErrorVector, FixMeasurement, HEADING, N, P, PSI, TAU, Transition, V,
+    Weighed,
 };
 use crate::fused::{FusedState, Mode};
 use crate::steps::StepObserver;
@@ -488,11 +489,17 @@ impl Backward {
         }
     }
 
-    /// Back through a covariance step: `Phi^T lambda`, `Phi^T Lambda Phi`.
+    /// Back through a covariance step: `Phi^T lambda`, `Phi^T Lambda Phi`,
+    /// with `Phi`'s sparsity spelled out (a dense product is six times the
+    /// work, and this runs at every 10 ms step of every span).
     fn through_step(&mut self, tr: &Transition) {
-        let phi = tr.matrix();
-        self.lambda = phi.transpose() * self.lambda;
-        self.info = phi.transpose() * self.info * phi;
+        let mut row = self.lambda.transpose();
+        times_transition(row.as_mut_slice(), 1, tr);
+        self.lambda = row.transpose();
+        // Phi^T Lambda Phi = ((Lambda Phi)^T Phi)^T, Lambda symmetric.
+        times_transition(self.info.as_mut_slice(), N, tr);
+        self.info.transpose_mut();
+        times_transition(self.info.as_mut_slice(), N, tr);
     }
 
     /// Back through a fix with gain `gain` (`None`: the fix ends the span,
@@ -514,6 +521,38 @@ impl Backward {
                 self.lambda = hts * fix.residual;
                 self.info = own;
             }
+        }
+    }
+}
+
+/// Replaces the `rows` x N column-major matrix `m` by `m Phi`: column
+/// `v_i` gains `d` times column `p_i`, each bias and attitude-error column
+/// `k` gains the velocity columns weighted by column `k` of `g`, and the
+/// attitude-error columns decay (`Phi` as [`Transition::matrix`] has it).
+fn times_transition(m: &mut [f64], rows: usize, tr: &Transition) {
+    let col = |j: usize| j * rows..(j + 1) * rows;
+    for k in 0..6 {
+        let decay = match B + k {
+            j if j == HEADING => tr.heading_decay,
+            j if j >= PSI => tr.tilt_decay,
+            _ => 1.0,
+        };
+        let mut acc = [0.0f64; N];
+        let acc = &mut acc[..rows];
+        for i in 0..3 {
+            let w = tr.g[(i, k)];
+            for (a, x) in acc.iter_mut().zip(&m[col(V + i)]) {
+                *a += w * x;
+            }
+        }
+        for (x, a) in m[col(B + k)].iter_mut().zip(acc.iter()) {
+            *x = *x * decay + a;
+        }
+    }
+    for i in 0..3 {
+        let (head, tail) = m.split_at_mut(col(V + i).start);
+        for (v, p) in tail[..rows].iter_mut().zip(&head[col(P + i)]) {
+            *v += tr.d * p;
         }
     }
 }
@@ -657,6 +696,29 @@ mod tests {
             assert_eq!(row.smoothed.mode, f.mode);
             assert_eq!(row.smoothed.t, f.t);
         }
+    }
+
+    #[test]
+    fn the_structured_transition_matches_the_dense_one() {
+        let mut g = SMatrix::<f64, 3, 6>::zeros();
+        for (i, x) in g.iter_mut().enumerate() {
+            *x = (i as f64 * 0.37).sin() * 0.01;
+        }
+        let tr = Transition {
+            d: 0.01,
+            g,
+            tilt_decay: 0.9998,
+            heading_decay: 0.9995,
+        };
+        let phi = tr.matrix();
+        let mut info = Cov::from_fn(|i, j| ((i * N + j) as f64 * 0.11).cos());
+        info = info * info.transpose();
+        let lambda = ErrorVector::from_fn(|i, _| (i as f64 * 0.7).sin());
+        let mut b = Backward { lambda, info };
+        b.through_step(&tr);
+        let dense_info = phi.transpose() * info * phi;
+        assert!((b.lambda - phi.transpose() * lambda).amax() < 1e-14);
+        assert!((b.info - dense_info).amax() < 1e-12 * dense_info.amax());
     }
 
     #[test]
