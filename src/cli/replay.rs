@@ -111,7 +111,15 @@ impl RowObservers {
         }
     }
 
-    fn row(&mut self, row: &SmoothedRow) {
+    /// A row as the forward filter wrote it.
+    fn forward_row(&mut self, state: &FusedState) {
+        let error_h = self.error_of(state);
+        self.summary.observe(state, error_h);
+        self.plot_point(state, error_h, None);
+    }
+
+    /// A row out of the smoother.
+    fn smoothed_row(&mut self, row: &SmoothedRow) {
         let state = &row.smoothed;
         let error_h = self.error_of(state);
         let forward_error_h = match row.fate {
@@ -122,6 +130,15 @@ impl RowObservers {
         if let Some(s) = self.summary.smoothing.as_mut() {
             s.observe(row, forward_error_h, error_h);
         }
+        self.plot_point(state, error_h, forward_error_h);
+    }
+
+    fn plot_point(
+        &mut self,
+        state: &FusedState,
+        error_h: Option<f64>,
+        forward_error_h: Option<f64>,
+    ) {
         if let Some(p) = self.plot.as_mut() {
             p.push(PlotPoint {
                 t_s: state.t.as_secs_f64(),
@@ -174,7 +191,7 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
             &mut ahrs,
             &mut tracker,
             &mut out,
-            |row| observers.row(row),
+            |row| observers.smoothed_row(row),
             on_refused,
         )?;
         if let Some(s) = observers.summary.smoothing.as_mut() {
@@ -191,11 +208,7 @@ pub fn run(args: &ReplayArgs) -> Result<(), CliError> {
             &mut out,
             |_, state, out| {
                 write_row(out, state)?;
-                observers.row(&SmoothedRow {
-                    forward: *state,
-                    smoothed: *state,
-                    fate: RowFate::Passed,
-                });
+                observers.forward_row(state);
                 Ok(())
             },
             on_refused,

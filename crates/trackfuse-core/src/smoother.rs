@@ -164,8 +164,8 @@ struct Step {
 
 #[derive(Debug, Clone, Copy)]
 struct HeldRow {
-    state: FusedState,
-    /// What goes out for it, once decided.
+    /// What goes out for it: the forward row, and once decided the
+    /// smoothed one.
     out: SmoothedRow,
     /// Steps recorded before the row: it lies between step
     /// `steps_before - 1` and step `steps_before`.
@@ -310,7 +310,6 @@ impl Smoother {
     /// in order.
     pub fn push_row(&mut self, state: &FusedState, mut emit: impl FnMut(&SmoothedRow)) {
         let row = HeldRow {
-            state: *state,
             out: passed(state),
             steps_before: self.steps.len(),
         };
@@ -319,7 +318,15 @@ impl Smoother {
                 self.phase = Phase::Occluded;
                 self.rows.push(row);
             }
-            (Phase::Passing, _) if self.rows.is_empty() => emit(&row.out),
+            (Phase::Passing, mode) if self.rows.is_empty() => {
+                if mode == Mode::Invalid {
+                    // No occlusion starts from the steps before an invalid
+                    // row (the next needs a fix first, which restarts):
+                    // a long invalid stretch must not pile them up.
+                    self.steps.clear();
+                }
+                emit(&row.out);
+            }
             (Phase::Passing, _) => {
                 self.rows.push(row);
                 self.decided = self.rows.len();
@@ -379,7 +386,7 @@ impl Smoother {
             Ending::Restart => self.stats.ended_restart += 1,
         }
         for r in &mut self.rows[self.decided..] {
-            r.out.fate = if r.state.mode == Mode::DeadReckoning {
+            r.out.fate = if r.out.forward.mode == Mode::DeadReckoning {
                 RowFate::ForwardOnly
             } else {
                 RowFate::Passed
@@ -412,22 +419,22 @@ impl Smoother {
             while r > self.decided && self.rows[r - 1].steps_before > j {
                 r -= 1;
                 let row = &mut self.rows[r];
-                if row.state.mode != Mode::DeadReckoning {
+                if row.out.forward.mode != Mode::DeadReckoning {
                     row.out.fate = RowFate::Passed;
                     continue;
                 }
                 match (dx, step.cov) {
                     (Some(dx_j), Some(cov)) => {
-                        let dx_row = interpolate(step.t, dx_j, later, row.state.t);
+                        let dx_row = interpolate(step.t, dx_j, later, row.out.forward.t);
                         row.out = smoothed_row(
-                            &row.state,
+                            &row.out.forward,
                             &dx_row,
                             &cov,
                             &adjoint.info,
                             &self.c_g_n,
                             &self.lever_arm_b,
                         );
-                        let h = row.out.smoothed.position - row.state.position;
+                        let h = row.out.smoothed.position - row.out.forward.position;
                         worst = worst.max(h.x.hypot(h.y));
                         self.stats.rows_smoothed += 1;
                     }
@@ -446,7 +453,7 @@ impl Smoother {
         for row in &mut self.rows[self.decided..r] {
             // Before the first held step (cannot happen: the span starts
             // at the fix before the occlusion); forward-only.
-            row.out.fate = if row.state.mode == Mode::DeadReckoning {
+            row.out.fate = if row.out.forward.mode == Mode::DeadReckoning {
                 RowFate::ForwardOnly
             } else {
                 RowFate::Passed
@@ -639,6 +646,7 @@ mod tests {
         rows: Vec<SmoothedRow>,
         stats: SmoothingStats,
         most_held_rows: usize,
+        most_held_steps: usize,
         fix: Vector3<f64>,
     }
 
@@ -650,7 +658,8 @@ mod tests {
         let smoother = Smoother::new(cfg.c_g_n, cfg.lever_arm_b, SMOOTHING_TAIL_S);
         let mut engine = Engine::with_observer(cfg, smoother);
         let fix = Vector3::new(12.0, -3.0, 0.5);
-        let (mut forward, mut rows, mut most_held_rows) = (Vec::new(), Vec::new(), 0);
+        let (mut forward, mut rows) = (Vec::new(), Vec::new());
+        let (mut most_held_rows, mut most_held_steps) = (0, 0);
         for t_ms in (0..end_ms).step_by(5) {
             let visible = !occluded.iter().any(|&(a, b)| (a..b).contains(&t_ms));
             if t_ms % 10 == 0 && visible {
@@ -668,7 +677,9 @@ mod tests {
             let state = engine.on_ahrs(sample).unwrap();
             forward.push(state);
             engine.observer_mut().push_row(&state, |r| rows.push(*r));
-            most_held_rows = most_held_rows.max(engine.observer().held().0);
+            let (held_rows, held_steps) = engine.observer().held();
+            most_held_rows = most_held_rows.max(held_rows);
+            most_held_steps = most_held_steps.max(held_steps);
         }
         engine.observer_mut().finish(|r| rows.push(*r));
         Run {
@@ -676,6 +687,7 @@ mod tests {
             stats: engine.observer().stats().clone(),
             rows,
             most_held_rows,
+            most_held_steps,
             fix,
         }
     }
@@ -778,6 +790,18 @@ mod tests {
         {
             assert_eq!(x.fate, RowFate::ForwardOnly);
         }
+    }
+
+    #[test]
+    fn a_long_invalid_stretch_holds_nothing() {
+        // 10 s of dead reckoning, then 28 s invalid while the engine keeps
+        // propagating its covariance.
+        let r = run(&[(2_000, 40_000)], 42_000, 2_000);
+        assert_rows_kept(&r);
+        assert_eq!(r.stats.ended_invalid, 1);
+        // The occlusion's 10 s of steps (one per 10 ms) at most.
+        assert!(r.most_held_steps <= 1_010, "{} steps held", r.most_held_steps);
+        assert!(r.most_held_rows <= 2_010, "{} rows held", r.most_held_rows);
     }
 
     #[test]
