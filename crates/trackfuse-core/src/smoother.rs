@@ -800,7 +800,11 @@ mod tests {
         assert_rows_kept(&r);
         assert_eq!(r.stats.ended_invalid, 1);
         // The occlusion's 10 s of steps (one per 10 ms) at most.
-        assert!(r.most_held_steps <= 1_010, "{} steps held", r.most_held_steps);
+        assert!(
+            r.most_held_steps <= 1_010,
+            "{} steps held",
+            r.most_held_steps
+        );
         assert!(r.most_held_rows <= 2_010, "{} rows held", r.most_held_rows);
     }
 
