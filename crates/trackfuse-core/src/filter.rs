@@ -340,7 +340,7 @@ impl ErrorStateFilter {
     ///
     /// Returns the transition it applied (the identity for `d <= 0`, which
     /// changes nothing), for the smoother (`crate::smoother`).
-    #[inline]
+    #[inline(always)]
     pub fn propagate(
         &mut self,
         d: f64,
