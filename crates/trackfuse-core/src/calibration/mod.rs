@@ -19,6 +19,7 @@
 //!
 //! Units are SI: points in metres, angles in radians.
 
+pub mod drive;
 pub mod geometry;
 pub mod joint;
 pub mod paper;

@@ -1,0 +1,1403 @@
+//! `C_g^n` from an ordinary drive with the beam visible (`calibrate
+//! --method drive`, `docs/calibration.md`), with the lever arm, the
+//! accelerometer bias and the tracker's time offset as by-products.
+//!
+//! Model. The accelerometer centre moves with `dv/dt = C_b^g (f - b) + g_vec
+//! - 2 w_ie x v` in g (the transport rate, below 1e-6 of the Earth rate at
+//! AGV speeds, is left out). The tracker sees the reflector at the fix time
+//! minus the time offset `dt`:
+//!
+//! ```text
+//! z_k = p0_w + v0_w tau + C_g^n (P(t_k) - M(t_k) b + R(t_k) l) - 2 w_n x S(t_k) - v_k dt
+//! ```
+//!
+//! with `P = double integral of (C_b^g f + g_vec)` and `M = double integral
+//! of C_b^g` over the AHRS samples (exact for a specific force and attitude
+//! linear between samples), `R = C_b^g` at the fix, `l` the lever arm in b,
+//! `S = integral of z` (the Coriolis term, from the tracker's own track),
+//! `v_k` the tracker's velocity, and an unknown position `p0_w` and velocity
+//! `v0_w` per window of `window_s` seconds. The windows bound what the
+//! integrated AHRS noise can drift; `p0_w` and `v0_w` enter linearly and are
+//! removed exactly by projecting every quantity of a window onto the
+//! complement of `[1, tau]` (variable projection). What is left is 10
+//! unknowns: a rotation perturbation of `C_g^n` (in n, `C <- exp(theta) C`),
+//! `b`, `l` and `dt`, found by Gauss-Newton from a closed-form start.
+//!
+//! Sigmas. The residuals of a window are correlated (integrated noise), those
+//! of different windows are not, so the covariance is the cluster-robust
+//! sandwich `H^-1 (sum_w g_w g_w^T) H^-1 G / (G - 10)` with the windows as
+//! clusters: it takes the residuals as they are, whatever their correlation.
+//!
+//! Observability. Tilt comes from gravity, heading from horizontal
+//! accelerations; the bias turns with the vehicle and so separates from the
+//! tilt only if the vehicle turns; at steady speed in turns of one sense the
+//! heading error looks like a bias along the track. A drive that lacks one
+//! of these manoeuvres is refused before solving ([`Manoeuvres`]), and a
+//! solution whose sigmas are still large is refused after.
+
+use super::so3;
+use super::stats::wrap_pi;
+use crate::conventions::{Euler, Table2Angles, skew};
+use crate::earth::Earth;
+use crate::samples::{AhrsSample, TrackerReport};
+use nalgebra::{Matrix3, Matrix3x2, SMatrix, SVector, Vector3};
+use std::fmt;
+
+/// The number of unknowns: rotation (3), bias (3), the lever arm's
+/// horizontal components (2), time offset. The vertical component is given
+/// ([`DriveOptions::lever_arm_z_m`]): on a level floor it moves the
+/// reflector only as the body tilts, a few millimetres for a metre, which
+/// a drive sees far less well than the tape measure does, and for the same
+/// reason the daemon hardly needs it (an error `e` moves the output by `e`
+/// times the tilt).
+pub const PARAMS: usize = 9;
+type ParamMatrix = SMatrix<f64, PARAMS, PARAMS>;
+type ParamVector = SVector<f64, PARAMS>;
+type FixJacobian = SMatrix<f64, 3, PARAMS>;
+
+/// The fewest tracker fixes a drive must have.
+pub const MIN_FIXES: usize = 500;
+/// The fewest AHRS samples a drive must have.
+pub const MIN_AHRS_SAMPLES: usize = 1000;
+/// The fewest fixes a window must have to be used.
+const MIN_WINDOW_FIXES: usize = 10;
+/// The fewest windows a solution needs: the sandwich covariance needs many
+/// more clusters than unknowns.
+pub const MIN_WINDOWS: usize = 3 * PARAMS;
+/// Half the span of the attitude fit at a fix, s.
+const ATTITUDE_FIT_S: f64 = 0.1;
+/// A reflector that stays within this of its first fix did not move, m.
+const NO_MOTION_M: f64 = 0.05;
+
+/// How the drive is solved.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveOptions {
+    /// Length of the windows with their own initial position and velocity, s.
+    pub window_s: f64,
+    /// Length of the windows of the closed-form start, s: long, so that the
+    /// unknown lever arm and bias are small against the motion.
+    pub start_window_s: f64,
+    /// Fixes or AHRS samples farther apart than this end a window, s.
+    pub max_gap_s: f64,
+    /// Gravity at the site, m/s^2 (positive).
+    pub gravity: f64,
+    /// Earth rate in g, rad/s.
+    pub earth_rate_g: Vector3<f64>,
+    /// A solution with a larger 1-sigma angle is refused, rad.
+    pub max_angle_sigma: f64,
+    /// A solution with a larger 1-sigma lever arm component is refused, m.
+    pub max_lever_arm_sigma: f64,
+    /// The lever arm's vertical component (in b), as measured, m.
+    pub lever_arm_z_m: f64,
+}
+
+impl DriveOptions {
+    /// The defaults at a site.
+    pub fn at_site(earth: &Earth) -> Self {
+        Self {
+            window_s: 2.0,
+            start_window_s: 8.0,
+            max_gap_s: 0.1,
+            gravity: earth.gravity,
+            earth_rate_g: earth.omega_ie,
+            max_angle_sigma: 0.5f64.to_radians(),
+            max_lever_arm_sigma: 0.02,
+            lever_arm_z_m: 0.0,
+        }
+    }
+}
+
+/// Which recording a problem is in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DriveSource {
+    Ahrs,
+    Tracker,
+}
+
+/// A manoeuvre the drive lacks, without which some angle is not observable.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum MissingManoeuvre {
+    /// No horizontal accelerations: standing still or a straight line at
+    /// constant speed; heading is not observable.
+    Accelerations,
+    /// No turns: the bias does not turn, so it cannot be told from the tilt.
+    Turns,
+    /// Turns of one sense only: at steady speed the heading error looks like
+    /// a bias along the track.
+    OtherTurningSense { left_deg: f64, right_deg: f64 },
+}
+
+impl fmt::Display for MissingManoeuvre {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            MissingManoeuvre::Accelerations => write!(
+                f,
+                "no accelerations (standing still or a straight line at constant speed): the heading is not observable; include starts and stops"
+            ),
+            MissingManoeuvre::Turns => write!(
+                f,
+                "no turns: the accelerometer bias cannot be told from the tilt; drive figure eights, turning both ways"
+            ),
+            MissingManoeuvre::OtherTurningSense {
+                left_deg,
+                right_deg,
+            } => write!(
+                f,
+                "turns of one sense only ({left_deg:.0} deg left, {right_deg:.0} deg right): the heading cannot be told from the bias along the track; drive figure eights, turning both ways"
+            ),
+        }
+    }
+}
+
+/// Why a drive cannot be calibrated.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DriveError {
+    TooFewFixes {
+        fixes: usize,
+        needed: usize,
+    },
+    TooFewAhrsSamples {
+        samples: usize,
+        needed: usize,
+    },
+    /// Time stamps out of order at this index (of the samples or reports).
+    Unsorted {
+        source: DriveSource,
+        index: usize,
+    },
+    /// The reflector did not move: standing still.
+    NoMotion {
+        span_m: f64,
+    },
+    /// Too few windows where the fixes overlap the AHRS without gaps.
+    TooFewWindows {
+        windows: usize,
+        needed: usize,
+    },
+    /// Manoeuvres the drive lacks.
+    Unobservable {
+        missing: Vec<MissingManoeuvre>,
+        manoeuvres: Manoeuvres,
+    },
+    /// Solved, but something is still undetermined.
+    Undetermined(String),
+}
+
+impl fmt::Display for DriveError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            DriveError::TooFewFixes { fixes, needed } => write!(
+                f,
+                "too few tracker fixes: {fixes} with a position; a drive needs at least {needed}"
+            ),
+            DriveError::TooFewAhrsSamples { samples, needed } => write!(
+                f,
+                "too few AHRS samples: {samples}; a drive needs at least {needed}"
+            ),
+            DriveError::Unsorted { source, index } => write!(
+                f,
+                "{} time stamps out of order at row {}",
+                match source {
+                    DriveSource::Ahrs => "AHRS",
+                    DriveSource::Tracker => "tracker",
+                },
+                index + 1
+            ),
+            DriveError::NoMotion { span_m } => write!(
+                f,
+                "no motion: the reflector stayed within {:.1} mm of its first fix; standing still determines neither the heading nor the accelerometer bias; drive starts and stops and figure eights, turning both ways",
+                span_m * 1e3
+            ),
+            DriveError::TooFewWindows { windows, needed } => write!(
+                f,
+                "too few stretches with the beam visible and the AHRS sampling: {windows} windows; at least {needed} are needed (does the tracker's time line match the AHRS's?)"
+            ),
+            DriveError::Unobservable {
+                missing,
+                manoeuvres,
+            } => {
+                let list: Vec<String> = missing.iter().map(ToString::to_string).collect();
+                write!(
+                    f,
+                    "the drive does not make every angle observable: {} ({manoeuvres})",
+                    list.join("; ")
+                )
+            }
+            DriveError::Undetermined(what) => {
+                write!(f, "the drive does not determine the answer: {what}")
+            }
+        }
+    }
+}
+
+/// What the drive did, from the AHRS in blocks of [`Manoeuvres::BLOCK_S`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Manoeuvres {
+    /// Heading turned counterclockwise (left) and clockwise (right), deg.
+    pub left_deg: f64,
+    pub right_deg: f64,
+    /// Time with a horizontal acceleration above [`Manoeuvres::ACCEL`], s.
+    pub accelerating_s: f64,
+    /// ... of it along the track forwards and backwards (starts, stops), s.
+    pub speeding_up_s: f64,
+    pub slowing_down_s: f64,
+    pub duration_s: f64,
+}
+
+impl Manoeuvres {
+    pub const BLOCK_S: f64 = 0.5;
+    /// A block turning less than this counts as straight (the AHRS noise
+    /// summed over blocks is far below), deg.
+    pub const TURN_DEG: f64 = 0.5;
+    /// A horizontal acceleration, m/s^2 (10 mg: well above an AHRS's bias).
+    pub const ACCEL: f64 = 0.1;
+    /// What a drive needs: seconds of accelerations, degrees of turns in all
+    /// and of the rarer sense.
+    pub const NEEDED_ACCEL_S: f64 = 2.0;
+    pub const NEEDED_TURN_DEG: f64 = 90.0;
+    pub const NEEDED_SENSE_DEG: f64 = 45.0;
+
+    /// The manoeuvres this drive lacks.
+    pub fn missing(&self) -> Vec<MissingManoeuvre> {
+        let mut m = Vec::new();
+        if self.accelerating_s < Self::NEEDED_ACCEL_S {
+            m.push(MissingManoeuvre::Accelerations);
+        }
+        if self.left_deg + self.right_deg < Self::NEEDED_TURN_DEG {
+            m.push(MissingManoeuvre::Turns);
+        } else if self.left_deg.min(self.right_deg) < Self::NEEDED_SENSE_DEG {
+            m.push(MissingManoeuvre::OtherTurningSense {
+                left_deg: self.left_deg,
+                right_deg: self.right_deg,
+            });
+        }
+        m
+    }
+}
+
+impl fmt::Display for Manoeuvres {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{:.0} s driven: turned {:.0} deg left and {:.0} deg right; accelerating {:.1} s, of it {:.1} s speeding up and {:.1} s slowing down",
+            self.duration_s,
+            self.left_deg,
+            self.right_deg,
+            self.accelerating_s,
+            self.speeding_up_s,
+            self.slowing_down_s
+        )
+    }
+}
+
+/// The AHRS forward axis in g made horizontal, and the horizontal
+/// acceleration, averaged over a block.
+fn block_motion(samples: &[AhrsSample], gravity: f64) -> (Vector3<f64>, Vector3<f64>) {
+    let mut forward = Vector3::zeros();
+    let mut accel = Vector3::zeros();
+    for s in samples {
+        let r = s.attitude.c_b_g();
+        forward += r.column(1);
+        accel += r * s.f_b;
+    }
+    let n = samples.len() as f64;
+    accel = accel / n - Vector3::new(0.0, 0.0, gravity);
+    forward.z = 0.0;
+    accel.z = 0.0;
+    (forward.normalize(), accel)
+}
+
+/// What the drive did (see [`Manoeuvres`]).
+pub fn manoeuvres(ahrs: &[AhrsSample], gravity: f64) -> Manoeuvres {
+    let mut m = Manoeuvres::default();
+    let Some((first, last)) = ahrs.first().zip(ahrs.last()) else {
+        return m;
+    };
+    m.duration_s = (last.t.0 - first.t.0) as f64 * 1e-9;
+    let mut previous_heading: Option<f64> = None;
+    let mut start = 0;
+    while start < ahrs.len() {
+        let t0 = ahrs[start].t.0;
+        let end = start
+            + ahrs[start..]
+                .iter()
+                .take_while(|s| ((s.t.0 - t0) as f64) * 1e-9 < Manoeuvres::BLOCK_S)
+                .count();
+        let block = &ahrs[start..end];
+        start = end;
+        let dur = (block.len() as f64 / ahrs.len() as f64) * m.duration_s;
+        let (forward, accel) = block_motion(block, gravity);
+        if accel.norm() > Manoeuvres::ACCEL {
+            m.accelerating_s += dur;
+        }
+        let along = accel.dot(&forward);
+        if along > Manoeuvres::ACCEL {
+            m.speeding_up_s += dur;
+        } else if along < -Manoeuvres::ACCEL {
+            m.slowing_down_s += dur;
+        }
+        // Heading clockwise from north: the forward axis is (sin, cos).
+        let heading = forward.x.atan2(forward.y);
+        if let Some(h) = previous_heading {
+            let turn = wrap_pi(heading - h).to_degrees();
+            if turn > Manoeuvres::TURN_DEG {
+                m.right_deg += turn;
+            } else if turn < -Manoeuvres::TURN_DEG {
+                m.left_deg -= turn;
+            }
+        }
+        previous_heading = Some(heading);
+    }
+    m
+}
+
+/// The AHRS as integrals over time: the g-frame acceleration `u = C_b^g f +
+/// g_vec` and `C_b^g`, each integrated once and twice from the first
+/// sample, taking both linear between samples.
+struct AhrsTrack {
+    t: Vec<f64>,
+    euler: Vec<Euler>,
+    c_b_g: Vec<Matrix3<f64>>,
+    u: Vec<Vector3<f64>>,
+    u1: Vec<Vector3<f64>>,
+    u2: Vec<Vector3<f64>>,
+    c1: Vec<Matrix3<f64>>,
+    c2: Vec<Matrix3<f64>>,
+}
+
+/// One step of the integrals of a quantity linear between `x0` and `x1`
+/// over `h`: `(x1, i1 + ..., i2 + ...)`.
+fn integrate_step<T>(x0: T, x1: T, i1: T, i2: T, h: f64) -> (T, T)
+where
+    T: Copy + std::ops::Add<Output = T> + std::ops::Mul<f64, Output = T>,
+{
+    let next1 = i1 + (x0 + x1) * (0.5 * h);
+    let next2 = i2 + i1 * h + (x0 * 2.0 + x1) * (h * h / 6.0);
+    (next1, next2)
+}
+
+/// The integrals at `s` into the interval starting at sample `j` of
+/// length `h`: `(i1, i2)` of `x` linear from `x0` to `x1`.
+fn integrate_part<T>(x0: T, x1: T, i1: T, i2: T, h: f64, s: f64) -> (T, T, T)
+where
+    T: Copy
+        + std::ops::Add<Output = T>
+        + std::ops::Sub<Output = T>
+        + std::ops::Mul<f64, Output = T>,
+{
+    let d = (x1 - x0) * (1.0 / h);
+    let x = x0 + d * s;
+    let part1 = i1 + x0 * s + d * (0.5 * s * s);
+    let part2 = i2 + i1 * s + x0 * (0.5 * s * s) + d * (s * s * s / 6.0);
+    (x, part1, part2)
+}
+
+impl AhrsTrack {
+    fn new(ahrs: &[AhrsSample], t_ref: i64, gravity: f64) -> Self {
+        let n = ahrs.len();
+        let g_vec = Vector3::new(0.0, 0.0, -gravity);
+        let mut tr = AhrsTrack {
+            t: Vec::with_capacity(n),
+            euler: ahrs.iter().map(|s| s.attitude).collect(),
+            c_b_g: Vec::with_capacity(n),
+            u: Vec::with_capacity(n),
+            u1: Vec::with_capacity(n),
+            u2: Vec::with_capacity(n),
+            c1: Vec::with_capacity(n),
+            c2: Vec::with_capacity(n),
+        };
+        for (j, s) in ahrs.iter().enumerate() {
+            let r = s.attitude.c_b_g();
+            let u = r * s.f_b + g_vec;
+            let t = (s.t.0 - t_ref) as f64 * 1e-9;
+            if j == 0 {
+                tr.u1.push(Vector3::zeros());
+                tr.u2.push(Vector3::zeros());
+                tr.c1.push(Matrix3::zeros());
+                tr.c2.push(Matrix3::zeros());
+            } else {
+                let h = t - tr.t[j - 1];
+                let (a1, a2) = integrate_step(tr.u[j - 1], u, tr.u1[j - 1], tr.u2[j - 1], h);
+                let (m1, m2) = integrate_step(tr.c_b_g[j - 1], r, tr.c1[j - 1], tr.c2[j - 1], h);
+                tr.u1.push(a1);
+                tr.u2.push(a2);
+                tr.c1.push(m1);
+                tr.c2.push(m2);
+            }
+            tr.t.push(t);
+            tr.c_b_g.push(r);
+            tr.u.push(u);
+        }
+        tr
+    }
+
+    /// The attitude at `t` from a least-squares quadratic in time of each
+    /// eq. 7 angle over the samples within +-[`ATTITUDE_FIT_S`]: the
+    /// attitude the lever arm is turned with. A single sample's attitude
+    /// noise (0.05 deg on 0.9 m of lever arm is 0.8 mm) would be most of
+    /// the residual; the fit keeps any motion up to its curvature and
+    /// divides the noise by about sqrt(samples / 2.25).
+    fn fitted_attitude(&self, j: usize, t: f64) -> Matrix3<f64> {
+        let lo = self.t.partition_point(|&x| x < t - ATTITUDE_FIT_S);
+        let hi = self.t.partition_point(|&x| x <= t + ATTITUDE_FIT_S);
+        if hi < lo + 5 {
+            return self.at(j, t).2;
+        }
+        let centre = self.euler[j];
+        let mut ata = Matrix3::zeros();
+        let mut atb = Matrix3::zeros();
+        for k in lo..hi {
+            let d = self.t[k] - t;
+            let row = Vector3::new(1.0, d, d * d);
+            let e = self.euler[k];
+            let y = Vector3::new(
+                wrap_pi(e.heading - centre.heading),
+                e.pitch - centre.pitch,
+                e.roll - centre.roll,
+            );
+            ata += row * row.transpose();
+            atb += row * y.transpose();
+        }
+        match ata.cholesky() {
+            Some(ch) => {
+                let c = ch.solve(&atb);
+                Euler::new(
+                    centre.heading + c[(0, 0)],
+                    centre.pitch + c[(0, 1)],
+                    centre.roll + c[(0, 2)],
+                )
+                .c_b_g()
+            }
+            None => self.at(j, t).2,
+        }
+    }
+
+    /// `(P, M, R, M1)` at time `t` in interval `j` (`t[j] <= t <= t[j+1]`).
+    fn at(&self, j: usize, t: f64) -> (Vector3<f64>, Matrix3<f64>, Matrix3<f64>, Matrix3<f64>) {
+        let h = self.t[j + 1] - self.t[j];
+        let s = t - self.t[j];
+        let (_, _, p) = integrate_part(self.u[j], self.u[j + 1], self.u1[j], self.u2[j], h, s);
+        let (r, m1, m) = integrate_part(
+            self.c_b_g[j],
+            self.c_b_g[j + 1],
+            self.c1[j],
+            self.c2[j],
+            h,
+            s,
+        );
+        (p, m, r, m1)
+    }
+}
+
+/// One fix with everything the model needs, after the projection of its
+/// window (except `t`, the fix time, s since the first AHRS sample, and
+/// `z_raw`, the fix as measured).
+#[derive(Debug, Clone, Copy)]
+struct Fix {
+    t: f64,
+    z: Vector3<f64>,
+    p: Vector3<f64>,
+    m: Matrix3<f64>,
+    r: Matrix3<f64>,
+    v: Vector3<f64>,
+    s: Vector3<f64>,
+    /// The integral of `C_b^g`: with the lever arm, what `s` has of the
+    /// reflector's turning that the accelerometer centre does not.
+    m1: Matrix3<f64>,
+}
+
+/// A window of consecutive fixes: `fixes[start..end]`.
+#[derive(Debug, Clone, Copy)]
+struct WindowRange {
+    start: usize,
+    end: usize,
+}
+
+/// Removes from each `x` of a window its least-squares line in `tau`.
+fn detrend<T>(tau: &[f64], xs: &mut [T], zero: T)
+where
+    T: Copy
+        + std::ops::Add<Output = T>
+        + std::ops::Sub<Output = T>
+        + std::ops::Mul<f64, Output = T>,
+{
+    let n = tau.len() as f64;
+    let tm = tau.iter().sum::<f64>() / n;
+    let xm = xs.iter().fold(zero, |a, &x| a + x) * (1.0 / n);
+    let stt: f64 = tau.iter().map(|t| (t - tm) * (t - tm)).sum();
+    let stx = tau
+        .iter()
+        .zip(xs.iter())
+        .fold(zero, |a, (&t, &x)| a + (x - xm) * (t - tm));
+    let slope = stx * (1.0 / stt);
+    for (x, &t) in xs.iter_mut().zip(tau) {
+        *x = (*x - xm) - slope * (t - tm);
+    }
+}
+
+/// Projects a window's fixes onto the complement of `[1, tau]`.
+fn project_window(fixes: &mut [Fix]) {
+    let tau: Vec<f64> = fixes.iter().map(|f| f.t).collect();
+    macro_rules! field {
+        ($name:ident, $zero:expr) => {{
+            let mut xs: Vec<_> = fixes.iter().map(|f| f.$name).collect();
+            detrend(&tau, &mut xs, $zero);
+            for (f, x) in fixes.iter_mut().zip(xs) {
+                f.$name = x;
+            }
+        }};
+    }
+    field!(z, Vector3::zeros());
+    field!(p, Vector3::zeros());
+    field!(m, Matrix3::zeros());
+    field!(r, Matrix3::zeros());
+    field!(v, Vector3::zeros());
+    field!(s, Vector3::zeros());
+    field!(m1, Matrix3::zeros());
+}
+
+/// The fixes in windows of `window_s`, with their tracker velocity and
+/// Coriolis integral, projected. A gap in the fixes or the AHRS ends a window.
+fn build_windows(
+    track: &AhrsTrack,
+    fixes: &[(f64, Vector3<f64>)],
+    window_s: f64,
+    max_gap_s: f64,
+) -> (Vec<Fix>, Vec<WindowRange>) {
+    let mut out: Vec<Fix> = Vec::with_capacity(fixes.len());
+    let mut windows = Vec::new();
+    let mut current: Vec<Fix> = Vec::new();
+    let mut j = 0;
+    let close = |current: &mut Vec<Fix>, out: &mut Vec<Fix>, windows: &mut Vec<WindowRange>| {
+        if current.len() >= MIN_WINDOW_FIXES {
+            finish_window(current);
+            let start = out.len();
+            out.append(current);
+            windows.push(WindowRange {
+                start,
+                end: out.len(),
+            });
+        }
+        current.clear();
+    };
+    let velocities = tracker_velocities(fixes, max_gap_s);
+    for (&(t, z), &v) in fixes.iter().zip(&velocities) {
+        while j + 1 < track.t.len() && track.t[j + 1] < t {
+            j += 1;
+        }
+        if t < track.t[0] || j + 1 >= track.t.len() || track.t[j + 1] - track.t[j] > max_gap_s {
+            close(&mut current, &mut out, &mut windows);
+            continue;
+        }
+        if let Some(first) = current.first() {
+            let last = current[current.len() - 1].t;
+            if t - first.t >= window_s || t - last > max_gap_s {
+                close(&mut current, &mut out, &mut windows);
+            }
+        }
+        let (p, m, _, m1) = track.at(j, t);
+        let r = track.fitted_attitude(j, t);
+        current.push(Fix {
+            t,
+            z,
+            p,
+            m,
+            r,
+            v,
+            s: Vector3::zeros(),
+            m1,
+        });
+    }
+    close(&mut current, &mut out, &mut windows);
+    (out, windows)
+}
+
+/// The tracker's velocity at each fix: a central difference over up to
+/// +-5 fixes without a gap (the time offset's regressor, needed to far less
+/// precision than the fixes carry), one-sided only where the fixes end.
+fn tracker_velocities(fixes: &[(f64, Vector3<f64>)], max_gap_s: f64) -> Vec<Vector3<f64>> {
+    let n = fixes.len();
+    let connected = |a: usize, b: usize| fixes[b].0 - fixes[a].0 <= max_gap_s * (b - a) as f64;
+    (0..n)
+        .map(|k| {
+            let mut half = 5.min(k).min(n - 1 - k);
+            while half > 1 && !connected(k - half, k + half) {
+                half -= 1;
+            }
+            let (a, b) = if half >= 1 && connected(k - half, k + half) {
+                (k - half, k + half)
+            } else if k + 1 < n && connected(k, k + 1) {
+                (k, k + 1)
+            } else if k > 0 {
+                (k - 1, k)
+            } else {
+                return Vector3::zeros();
+            };
+            (fixes[b].1 - fixes[a].1) / (fixes[b].0 - fixes[a].0)
+        })
+        .collect()
+}
+
+/// Fills a window's tracker velocities and position integrals, then
+/// projects it.
+fn finish_window(fixes: &mut [Fix]) {
+    let n = fixes.len();
+    let mut s = Vector3::zeros();
+    for k in 1..n {
+        s += (fixes[k].z + fixes[k - 1].z - 2.0 * fixes[0].z)
+            * (0.5 * (fixes[k].t - fixes[k - 1].t));
+        fixes[k].s = s;
+    }
+    let t_raw: Vec<f64> = fixes.iter().map(|f| f.t).collect();
+    let t0 = t_raw[0];
+    for f in fixes.iter_mut() {
+        f.t -= t0;
+    }
+    project_window(fixes);
+    for (f, t) in fixes.iter_mut().zip(t_raw) {
+        f.t = t;
+    }
+}
+
+/// The unknowns.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct State {
+    c_g_n: Matrix3<f64>,
+    bias: Vector3<f64>,
+    lever: Vector3<f64>,
+    dt: f64,
+}
+
+impl State {
+    /// The integral of the accelerometer centre's position (the reflector's
+    /// less the lever arm), for the Coriolis term.
+    fn centre_integral(&self, f: &Fix) -> Vector3<f64> {
+        f.s - self.c_g_n * (f.m1 * self.lever)
+    }
+
+    fn residual(&self, f: &Fix, omega_n: &Vector3<f64>) -> Vector3<f64> {
+        let w = f.p - f.m * self.bias + f.r * self.lever;
+        let coriolis = 2.0 * omega_n.cross(&self.centre_integral(f));
+        f.z - (self.c_g_n * w - coriolis - f.v * self.dt)
+    }
+
+    /// The residual and its Jacobian in (theta, b, l, dt); the Coriolis
+    /// term's dependence on `C_g^n` (1e-4 of the others) is left out.
+    fn linearize(&self, f: &Fix, omega_n: &Vector3<f64>) -> (Vector3<f64>, FixJacobian) {
+        let w = f.p - f.m * self.bias + f.r * self.lever;
+        let cw = self.c_g_n * w;
+        let coriolis = 2.0 * omega_n.cross(&self.centre_integral(f));
+        let r = f.z - (cw - coriolis - f.v * self.dt);
+        let mut j = FixJacobian::zeros();
+        j.fixed_view_mut::<3, 3>(0, 0).copy_from(&skew(&cw));
+        j.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&(self.c_g_n * f.m));
+        j.fixed_view_mut::<3, 2>(0, 6)
+            .copy_from(&(-self.c_g_n * f.r.fixed_columns::<2>(0)));
+        j.fixed_view_mut::<3, 1>(0, 8).copy_from(&f.v);
+        (r, j)
+    }
+
+    fn apply(&self, d: &ParamVector) -> State {
+        State {
+            c_g_n: so3::exp(&Vector3::new(d[0], d[1], d[2])) * self.c_g_n,
+            bias: self.bias + Vector3::new(d[3], d[4], d[5]),
+            lever: self.lever + Vector3::new(d[6], d[7], 0.0),
+            dt: self.dt + d[8],
+        }
+    }
+}
+
+/// The sum of squared residuals.
+fn cost(state: &State, fixes: &[Fix], omega_g: &Vector3<f64>) -> f64 {
+    let omega_n = state.c_g_n * omega_g;
+    fixes
+        .iter()
+        .map(|f| state.residual(f, &omega_n).norm_squared())
+        .sum()
+}
+
+/// Per window: its information `J^T J` and score `J^T r`.
+fn window_normals(
+    state: &State,
+    fixes: &[Fix],
+    windows: &[WindowRange],
+    omega_g: &Vector3<f64>,
+) -> Vec<(ParamMatrix, ParamVector)> {
+    let omega_n = state.c_g_n * omega_g;
+    windows
+        .iter()
+        .map(|w| {
+            let mut h = ParamMatrix::zeros();
+            let mut g = ParamVector::zeros();
+            for f in &fixes[w.start..w.end] {
+                let (r, j) = state.linearize(f, &omega_n);
+                h += j.transpose() * j;
+                g += j.transpose() * r;
+            }
+            (h, g)
+        })
+        .collect()
+}
+
+/// Gauss-Newton from `start`, halving a step that does not lower the cost.
+fn gauss_newton(
+    start: State,
+    fixes: &[Fix],
+    windows: &[WindowRange],
+    omega_g: &Vector3<f64>,
+) -> Result<(State, usize), DriveError> {
+    let mut state = start;
+    let mut current = cost(&state, fixes, omega_g);
+    for iteration in 1..=30 {
+        let normals = window_normals(&state, fixes, windows, omega_g);
+        let h: ParamMatrix = normals.iter().map(|n| n.0).sum();
+        let g: ParamVector = normals.iter().map(|n| n.1).sum();
+        let Some(chol) = h.cholesky() else {
+            return Err(DriveError::Undetermined(
+                "the normal matrix is singular".into(),
+            ));
+        };
+        let mut step = -chol.solve(&g);
+        let mut accepted = false;
+        for _ in 0..20 {
+            let next = state.apply(&step);
+            let c = cost(&next, fixes, omega_g);
+            if c <= current {
+                state = next;
+                current = c;
+                accepted = true;
+                break;
+            }
+            step *= 0.5;
+        }
+        let small = step.fixed_rows::<3>(0).norm() < 1e-11
+            && step.fixed_rows::<5>(3).norm() < 1e-10
+            && step[8].abs() < 1e-10;
+        if !accepted || small {
+            return Ok((state, iteration));
+        }
+    }
+    Ok((state, 30))
+}
+
+/// The closed-form start: over long windows, the horizontal part of the
+/// double-integrated AHRS acceleration against the tracker's positions,
+/// `z = B P_h` with `B` 3 x 2 by least squares; its nearest matrix with
+/// orthonormal columns gives the images of east and north in n, their cross
+/// product that of up. Needs horizontal accelerations in two directions.
+fn closed_form_start(fixes: &[Fix]) -> Result<Matrix3<f64>, DriveError> {
+    let mut szp = Matrix3x2::zeros();
+    let mut spp = nalgebra::Matrix2::zeros();
+    for f in fixes {
+        let ph = nalgebra::Vector2::new(f.p.x, f.p.y);
+        szp += f.z * ph.transpose();
+        spp += ph * ph.transpose();
+    }
+    let eig = spp.symmetric_eigen();
+    let (lo, hi) = (eig.eigenvalues.min(), eig.eigenvalues.max());
+    if !(lo > 1e-6 * hi && hi > 0.0) {
+        return Err(DriveError::Undetermined(
+            "the horizontal accelerations all point one way: the heading is not observable".into(),
+        ));
+    }
+    let Some(inv) = spp.try_inverse() else {
+        return Err(DriveError::Undetermined(
+            "the horizontal accelerations all point one way".into(),
+        ));
+    };
+    let b = szp * inv;
+    let svd = b.svd(true, true);
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
+        return Err(DriveError::Undetermined(
+            "the closed-form start failed".into(),
+        ));
+    };
+    let q = u * vt;
+    let c1: Vector3<f64> = q.column(0).into();
+    let c2: Vector3<f64> = q.column(1).into();
+    Ok(Matrix3::from_columns(&[c1, c2, c1.cross(&c2)]))
+}
+
+/// What one kind of stretch of the drive contributed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum WindowKind {
+    LeftTurn,
+    RightTurn,
+    SpeedingUp,
+    SlowingDown,
+    /// Neither turning nor speeding up or slowing down: standing still or
+    /// cruising (the AHRS alone cannot tell them apart); contributes little.
+    Steady,
+}
+
+impl WindowKind {
+    pub const ALL: [WindowKind; 5] = [
+        WindowKind::LeftTurn,
+        WindowKind::RightTurn,
+        WindowKind::SpeedingUp,
+        WindowKind::SlowingDown,
+        WindowKind::Steady,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            WindowKind::LeftTurn => "left turn",
+            WindowKind::RightTurn => "right turn",
+            WindowKind::SpeedingUp => "speeding up",
+            WindowKind::SlowingDown => "slowing down",
+            WindowKind::Steady => "steady",
+        }
+    }
+}
+
+/// One window of the solution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveWindow {
+    /// First and last fix time, s since the first AHRS sample.
+    pub start_s: f64,
+    pub end_s: f64,
+    pub fixes: usize,
+    pub kind: WindowKind,
+    /// Its share of what is known of yaw, pitch and roll: `(A H^-1 H_w H^-1
+    /// A^T)_ii / (A H^-1 A^T)_ii`, which sums to 1 over the windows.
+    pub share: [f64; 3],
+    /// RMS of its residuals (all three axes), m.
+    pub rms: f64,
+}
+
+/// One fix's residual, in n, after its window's position and velocity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FixResidual {
+    pub t_s: f64,
+    pub residual: Vector3<f64>,
+}
+
+/// The solution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DriveSolution {
+    pub c_g_n: Matrix3<f64>,
+    pub angles: Table2Angles,
+    /// 1-sigma of yaw, pitch, roll, rad.
+    pub angle_sigma: [f64; 3],
+    /// 1-sigma of the rotation about n's axes, rad.
+    pub rotation_sigma: Vector3<f64>,
+    /// The reflector relative to the accelerometer centre, in b, m (z as
+    /// given, with sigma 0).
+    pub lever_arm_b: Vector3<f64>,
+    pub lever_arm_sigma: Vector3<f64>,
+    /// Accelerometer bias in b, m/s^2 (with any error of the site's
+    /// gravity in its z component).
+    pub accel_bias_b: Vector3<f64>,
+    pub accel_bias_sigma: Vector3<f64>,
+    /// A fix stamped t saw the reflector at t - this, s.
+    pub time_offset_s: f64,
+    pub time_offset_sigma_s: f64,
+    /// Of (rotation in n, bias, lever arm x and y, time offset).
+    pub covariance: ParamMatrix,
+    pub start_c_g_n: Matrix3<f64>,
+    pub iterations: usize,
+    pub windows: Vec<DriveWindow>,
+    pub residuals: Vec<FixResidual>,
+    /// RMS residual per axis of n, m.
+    pub rms: Vector3<f64>,
+    pub fixes_used: usize,
+    pub manoeuvres: Manoeuvres,
+}
+
+/// Table 2 angles of `exp(theta) C` and their Jacobian in theta.
+fn angle_jacobian(c: &Matrix3<f64>) -> Matrix3<f64> {
+    let h = 1e-6;
+    let f = |th: Vector3<f64>| {
+        let a = Table2Angles::from_c_g_n(&(so3::exp(&th) * c));
+        Vector3::new(a.yaw, a.pitch, a.roll)
+    };
+    let mut j = Matrix3::zeros();
+    for i in 0..3 {
+        let mut d = Vector3::zeros();
+        d[i] = h;
+        j.set_column(i, &((f(d) - f(-d)).map(wrap_pi) / (2.0 * h)));
+    }
+    j
+}
+
+/// Checks the inputs and returns the fixes with a position, as (s since the
+/// first AHRS sample, position).
+fn checked_fixes(
+    ahrs: &[AhrsSample],
+    tracker: &[TrackerReport],
+) -> Result<Vec<(f64, Vector3<f64>)>, DriveError> {
+    if let Some(i) = ahrs.windows(2).position(|w| w[1].t.0 <= w[0].t.0) {
+        return Err(DriveError::Unsorted {
+            source: DriveSource::Ahrs,
+            index: i + 1,
+        });
+    }
+    if let Some(i) = tracker.windows(2).position(|w| w[1].t.0 < w[0].t.0) {
+        return Err(DriveError::Unsorted {
+            source: DriveSource::Tracker,
+            index: i + 1,
+        });
+    }
+    if ahrs.len() < MIN_AHRS_SAMPLES {
+        return Err(DriveError::TooFewAhrsSamples {
+            samples: ahrs.len(),
+            needed: MIN_AHRS_SAMPLES,
+        });
+    }
+    let t_ref = ahrs[0].t.0;
+    let fixes: Vec<(f64, Vector3<f64>)> = tracker
+        .iter()
+        .filter_map(|r| r.position.map(|p| ((r.t.0 - t_ref) as f64 * 1e-9, p)))
+        .collect();
+    if fixes.len() < MIN_FIXES {
+        return Err(DriveError::TooFewFixes {
+            fixes: fixes.len(),
+            needed: MIN_FIXES,
+        });
+    }
+    let span = fixes
+        .iter()
+        .map(|(_, p)| (p - fixes[0].1).norm())
+        .fold(0.0, f64::max);
+    if span < NO_MOTION_M {
+        return Err(DriveError::NoMotion { span_m: span });
+    }
+    Ok(fixes)
+}
+
+/// Calibrates `C_g^n` (and the by-products) from a drive: the AHRS samples
+/// and the tracker's reports on one time line, both sorted.
+pub fn solve_drive(
+    ahrs: &[AhrsSample],
+    tracker: &[TrackerReport],
+    opts: &DriveOptions,
+) -> Result<DriveSolution, DriveError> {
+    let fixes = checked_fixes(ahrs, tracker)?;
+    let manoeuvres = manoeuvres(ahrs, opts.gravity);
+    let missing = manoeuvres.missing();
+    if !missing.is_empty() {
+        return Err(DriveError::Unobservable {
+            missing,
+            manoeuvres,
+        });
+    }
+    let track = AhrsTrack::new(ahrs, ahrs[0].t.0, opts.gravity);
+    let (start_fixes, _) = build_windows(&track, &fixes, opts.start_window_s, opts.max_gap_s);
+    let start_c_g_n = closed_form_start(&start_fixes)?;
+    drop(start_fixes);
+    let (fixes, windows) = build_windows(&track, &fixes, opts.window_s, opts.max_gap_s);
+    drop(track);
+    if windows.len() < MIN_WINDOWS {
+        return Err(DriveError::TooFewWindows {
+            windows: windows.len(),
+            needed: MIN_WINDOWS,
+        });
+    }
+    let start = State {
+        c_g_n: start_c_g_n,
+        bias: Vector3::zeros(),
+        lever: Vector3::new(0.0, 0.0, opts.lever_arm_z_m),
+        dt: 0.0,
+    };
+    let (state, iterations) = gauss_newton(start, &fixes, &windows, &opts.earth_rate_g)?;
+    let mut sol = solution(&state, &fixes, &windows, opts, ahrs)?;
+    sol.start_c_g_n = start_c_g_n;
+    sol.iterations = iterations;
+    sol.manoeuvres = manoeuvres;
+    check_determined(&sol, opts)?;
+    Ok(sol)
+}
+
+/// The covariance (cluster-robust sandwich over the windows), the sigmas,
+/// the residuals and each window's contribution at the solution.
+fn solution(
+    state: &State,
+    fixes: &[Fix],
+    windows: &[WindowRange],
+    opts: &DriveOptions,
+    ahrs: &[AhrsSample],
+) -> Result<DriveSolution, DriveError> {
+    let normals = window_normals(state, fixes, windows, &opts.earth_rate_g);
+    let h: ParamMatrix = normals.iter().map(|n| n.0).sum();
+    let Some(h_inv) = h.try_inverse() else {
+        return Err(DriveError::Undetermined(
+            "the normal matrix is singular".into(),
+        ));
+    };
+    let meat: ParamMatrix = normals.iter().map(|n| n.1 * n.1.transpose()).sum();
+    let g = windows.len() as f64;
+    let covariance = h_inv * meat * h_inv * (g / (g - PARAMS as f64));
+    let aj = angle_jacobian(&state.c_g_n);
+    let mut a = SMatrix::<f64, 3, PARAMS>::zeros();
+    a.fixed_view_mut::<3, 3>(0, 0).copy_from(&aj);
+    let angle_cov = a * covariance * a.transpose();
+    let sd = |i: usize| covariance[(i, i)].max(0.0).sqrt();
+    let omega_n = state.c_g_n * opts.earth_rate_g;
+    let residuals: Vec<FixResidual> = fixes
+        .iter()
+        .map(|f| FixResidual {
+            t_s: f.t,
+            residual: state.residual(f, &omega_n),
+        })
+        .collect();
+    let n = residuals.len() as f64;
+    let rms = residuals
+        .iter()
+        .fold(Vector3::zeros(), |acc, r| {
+            acc + r.residual.component_mul(&r.residual)
+        })
+        .map(|s| (s / n).sqrt());
+    let prior = a * h_inv * a.transpose();
+    let drive_windows = windows
+        .iter()
+        .zip(&normals)
+        .map(|(w, (hw, _))| {
+            let part = a * h_inv * hw * h_inv * a.transpose();
+            let fx = &fixes[w.start..w.end];
+            let ss: f64 = residuals[w.start..w.end]
+                .iter()
+                .map(|r| r.residual.norm_squared())
+                .sum();
+            DriveWindow {
+                start_s: fx[0].t,
+                end_s: fx[fx.len() - 1].t,
+                fixes: fx.len(),
+                kind: window_kind(ahrs, fx[0].t, fx[fx.len() - 1].t, opts.gravity),
+                share: std::array::from_fn(|i| part[(i, i)] / prior[(i, i)]),
+                rms: (ss / (3.0 * fx.len() as f64)).sqrt(),
+            }
+        })
+        .collect();
+    Ok(DriveSolution {
+        c_g_n: state.c_g_n,
+        angles: Table2Angles::from_c_g_n(&state.c_g_n),
+        angle_sigma: std::array::from_fn(|i| angle_cov[(i, i)].max(0.0).sqrt()),
+        rotation_sigma: Vector3::new(sd(0), sd(1), sd(2)),
+        lever_arm_b: state.lever,
+        lever_arm_sigma: Vector3::new(sd(6), sd(7), 0.0),
+        accel_bias_b: state.bias,
+        accel_bias_sigma: Vector3::new(sd(3), sd(4), sd(5)),
+        time_offset_s: state.dt,
+        time_offset_sigma_s: sd(8),
+        covariance,
+        start_c_g_n: state.c_g_n,
+        iterations: 0,
+        windows: drive_windows,
+        residuals,
+        rms,
+        fixes_used: fixes.len(),
+        manoeuvres: Manoeuvres::default(),
+    })
+}
+
+/// What the vehicle did in a window (from the AHRS samples of its span).
+fn window_kind(ahrs: &[AhrsSample], start_s: f64, end_s: f64, gravity: f64) -> WindowKind {
+    let t_ref = ahrs[0].t.0;
+    let at = |t: f64| {
+        let ns = t_ref + (t * 1e9) as i64;
+        ahrs.partition_point(|s| s.t.0 < ns)
+    };
+    let (a, b) = (at(start_s), at(end_s).max(at(start_s) + 1).min(ahrs.len()));
+    let m = manoeuvres(&ahrs[a..b], gravity);
+    let dur = (end_s - start_s).max(1e-9);
+    // 5 deg/s of turning makes it a turn; 1/4 of the time accelerating
+    // along the track a start or a stop.
+    let turn = m.right_deg - m.left_deg;
+    if turn.abs() > 5.0 * dur {
+        return if turn > 0.0 {
+            WindowKind::RightTurn
+        } else {
+            WindowKind::LeftTurn
+        };
+    }
+    if m.speeding_up_s > 0.25 * dur {
+        WindowKind::SpeedingUp
+    } else if m.slowing_down_s > 0.25 * dur {
+        WindowKind::SlowingDown
+    } else {
+        WindowKind::Steady
+    }
+}
+
+/// Refuses a solution some part of which the drive left undetermined.
+fn check_determined(sol: &DriveSolution, opts: &DriveOptions) -> Result<(), DriveError> {
+    let names = ["yaw", "pitch", "roll"];
+    for (name, s) in names.iter().zip(sol.angle_sigma) {
+        if s.is_nan() || s > opts.max_angle_sigma {
+            return Err(DriveError::Undetermined(format!(
+                "{name} 1-sigma {:.3} deg exceeds {:.3} deg ({})",
+                s.to_degrees(),
+                opts.max_angle_sigma.to_degrees(),
+                sol.manoeuvres
+            )));
+        }
+    }
+    let worst = sol.lever_arm_sigma.max();
+    if worst.is_nan() || worst > opts.max_lever_arm_sigma {
+        return Err(DriveError::Undetermined(format!(
+            "lever arm 1-sigma {:.1} mm exceeds {:.1} mm: the drive needs more turning ({})",
+            worst * 1e3,
+            opts.max_lever_arm_sigma * 1e3,
+            sol.manoeuvres
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+    use crate::time::Timestamp;
+
+    /// A synthetic drive: a figure of eight (both turning senses) at a
+    /// speed that varies (speeding up and slowing down), a little body
+    /// wobble; `straight` drives a straight line at constant speed instead,
+    /// `circle` a circle of one sense at constant speed.
+    #[derive(Clone, Copy)]
+    enum Path {
+        FigureEight,
+        Straight,
+        Circle,
+        Standing,
+    }
+
+    /// Position, velocity, acceleration in g and attitude at t.
+    fn motion(path: Path, t: f64) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>, Euler) {
+        let (p, v, a) = match path {
+            Path::FigureEight => {
+                let (s, ds, dds) = (
+                    t - (0.5 / 0.3) * (0.3 * t).cos(),
+                    1.0 + 0.5 * (0.3 * t).sin(),
+                    0.15 * (0.3 * t).cos(),
+                );
+                let (sx, cx) = (0.2 * s).sin_cos();
+                let (sy, cy) = (0.4 * s).sin_cos();
+                let p = Vector3::new(6.0 * sx, 3.0 * sy, 0.0);
+                let dp = Vector3::new(1.2 * cx, 1.2 * cy, 0.0);
+                let ddp = Vector3::new(-0.24 * sx, -0.48 * sy, 0.0);
+                (p, dp * ds, ddp * (ds * ds) + dp * dds)
+            }
+            Path::Straight => (
+                Vector3::new(0.8 * t, 0.3 * t, 0.0),
+                Vector3::new(0.8, 0.3, 0.0),
+                Vector3::zeros(),
+            ),
+            Path::Circle => {
+                let (s, c) = (0.25 * t).sin_cos();
+                (
+                    Vector3::new(4.0 * s, 4.0 * c, 0.0),
+                    Vector3::new(c, -s, 0.0),
+                    Vector3::new(-0.25 * s, -0.25 * c, 0.0),
+                )
+            }
+            Path::Standing => (Vector3::zeros(), Vector3::zeros(), Vector3::zeros()),
+        };
+        let heading = if v.norm() > 1e-9 { v.x.atan2(v.y) } else { 0.7 };
+        let pitch = 0.3f64.to_radians() * (std::f64::consts::TAU * t / 7.0).sin();
+        let roll = 0.2f64.to_radians() * (std::f64::consts::TAU * t / 11.0).sin();
+        (p, v, a, Euler::new(heading, pitch, roll))
+    }
+
+    struct Truth {
+        c_g_n: Matrix3<f64>,
+        lever: Vector3<f64>,
+        bias: Vector3<f64>,
+        dt: f64,
+    }
+
+    fn truth() -> Truth {
+        Truth {
+            c_g_n: Table2Angles {
+                yaw: (-40.767f64).to_radians(),
+                pitch: 0.155f64.to_radians(),
+                roll: 1.745f64.to_radians(),
+            }
+            .c_g_n(),
+            lever: Vector3::new(0.12, 0.25, 0.9),
+            bias: Vector3::new(0.015, -0.02, 0.01),
+            dt: 0.003,
+        }
+    }
+
+    /// Noise: (AHRS tilt and heading, rad; accelerometer white noise
+    /// density, m/s^2/sqrt(Hz); tracker, m).
+    fn simulate(
+        path: Path,
+        secs: f64,
+        noise: [f64; 4],
+        seed: u64,
+    ) -> (Vec<AhrsSample>, Vec<TrackerReport>, Truth, Earth) {
+        let tr = truth();
+        let earth = Earth::new(39.1f64.to_radians(), 50.0, None);
+        let mut rng = Rng::new(seed);
+        let ahrs_hz = 200.0;
+        let g_vec = Vector3::new(0.0, 0.0, -earth.gravity);
+        let ahrs = (0..(secs * ahrs_hz) as usize)
+            .map(|k| {
+                let t = k as f64 / ahrs_hz;
+                let (_, v, a, e) = motion(path, t);
+                let f_g = a + 2.0 * earth.omega_ie.cross(&v) - g_vec;
+                let accel_noise = Vector3::new(rng.normal(), rng.normal(), rng.normal())
+                    * noise[2]
+                    * ahrs_hz.sqrt();
+                let f_b = e.c_b_g().transpose() * f_g + tr.bias + accel_noise;
+                let mut e = e;
+                e.pitch += rng.normal() * noise[0];
+                e.roll += rng.normal() * noise[0];
+                e.heading += rng.normal() * noise[1];
+                AhrsSample {
+                    t: Timestamp((t * 1e9).round() as i64),
+                    attitude: e,
+                    f_b,
+                }
+            })
+            .collect();
+        let origin = Vector3::new(8.0, 5.0, -0.8);
+        let tracker = (0..(secs * 100.0) as usize - 1)
+            .map(|k| {
+                let t = k as f64 / 100.0 + 0.0021;
+                let (p, _, _, e) = motion(path, t - tr.dt);
+                let z = origin + tr.c_g_n * (p + e.c_b_g() * tr.lever);
+                let n = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * noise[3];
+                TrackerReport {
+                    t: Timestamp((t * 1e9).round() as i64),
+                    position: Some(z + n),
+                }
+            })
+            .collect();
+        (ahrs, tracker, tr, earth)
+    }
+
+    fn options(earth: &Earth, tr: &Truth) -> DriveOptions {
+        DriveOptions {
+            lever_arm_z_m: tr.lever.z,
+            ..DriveOptions::at_site(earth)
+        }
+    }
+
+    fn realistic() -> [f64; 4] {
+        [
+            0.05f64.to_radians(),
+            0.1f64.to_radians(),
+            100e-6 * 9.81,
+            60e-6,
+        ]
+    }
+
+    #[test]
+    fn exact_data_recovers_the_truth() {
+        let (ahrs, tracker, tr, earth) = simulate(Path::FigureEight, 120.0, [0.0; 4], 1);
+        let sol = solve_drive(&ahrs, &tracker, &options(&earth, &tr)).unwrap();
+        let e = crate::conventions::rotation_angle_between(&sol.c_g_n, &tr.c_g_n);
+        assert!(e < 2e-6, "C_g^n off by {e} rad");
+        assert!(
+            (sol.lever_arm_b - tr.lever).norm() < 1e-5,
+            "{}",
+            sol.lever_arm_b
+        );
+        assert!(
+            (sol.accel_bias_b - tr.bias).norm() < 1e-5,
+            "{}",
+            sol.accel_bias_b
+        );
+        // What is left is the first-order time offset's `a dt^2 / 2`.
+        assert!(
+            (sol.time_offset_s - tr.dt).abs() < 1e-5,
+            "{}",
+            sol.time_offset_s
+        );
+        let shares: f64 = sol.windows.iter().map(|w| w.share[0]).sum();
+        assert!((shares - 1.0).abs() < 1e-9, "yaw shares sum to {shares}");
+    }
+
+    #[test]
+    fn noisy_drives_are_within_their_sigmas() {
+        let mut sum_sq = 0.0;
+        let mut n = 0.0;
+        for seed in 0..8 {
+            let (ahrs, tracker, tr, earth) = simulate(Path::FigureEight, 90.0, realistic(), seed);
+            let sol = solve_drive(&ahrs, &tracker, &options(&earth, &tr))
+                .unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+            let truth = Table2Angles::from_c_g_n(&tr.c_g_n);
+            let err = [
+                sol.angles.yaw - truth.yaw,
+                sol.angles.pitch - truth.pitch,
+                sol.angles.roll - truth.roll,
+            ];
+            for (e, s) in err.iter().zip(sol.angle_sigma) {
+                assert!(e.abs() < 5.0 * s, "seed {seed}: error {e} sigma {s}");
+                assert!(s < 0.05f64.to_radians(), "seed {seed}: sigma {s}");
+                sum_sq += (e / s).powi(2);
+                n += 1.0;
+            }
+            assert!(
+                (sol.lever_arm_b - tr.lever).norm() < 2e-3,
+                "{}",
+                sol.lever_arm_b
+            );
+        }
+        let rms = (sum_sq / n).sqrt();
+        assert!((0.4..2.0).contains(&rms), "error / sigma RMS {rms}");
+    }
+
+    #[test]
+    fn a_straight_line_at_constant_speed_is_refused() {
+        let (ahrs, tracker, _, earth) = simulate(Path::Straight, 60.0, realistic(), 3);
+        let err = solve_drive(&ahrs, &tracker, &DriveOptions::at_site(&earth)).unwrap_err();
+        let DriveError::Unobservable { missing, .. } = &err else {
+            panic!("{err}");
+        };
+        assert_eq!(
+            missing,
+            &[MissingManoeuvre::Accelerations, MissingManoeuvre::Turns]
+        );
+        let text = err.to_string();
+        assert!(
+            text.contains("starts and stops") && text.contains("no turns"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn standing_still_is_refused() {
+        let (ahrs, tracker, _, earth) = simulate(Path::Standing, 60.0, realistic(), 4);
+        let err = solve_drive(&ahrs, &tracker, &DriveOptions::at_site(&earth)).unwrap_err();
+        assert!(matches!(err, DriveError::NoMotion { .. }), "{err}");
+        assert!(err.to_string().contains("standing still"), "{err}");
+    }
+
+    #[test]
+    fn circles_of_one_sense_are_refused() {
+        let (ahrs, tracker, _, earth) = simulate(Path::Circle, 60.0, realistic(), 5);
+        let err = solve_drive(&ahrs, &tracker, &DriveOptions::at_site(&earth)).unwrap_err();
+        let DriveError::Unobservable { missing, .. } = &err else {
+            panic!("{err}");
+        };
+        assert!(
+            matches!(missing[..], [MissingManoeuvre::OtherTurningSense { .. }]),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn too_few_fixes_and_unsorted_times_are_errors() {
+        let (ahrs, mut tracker, _, earth) = simulate(Path::FigureEight, 30.0, [0.0; 4], 6);
+        let opts = DriveOptions::at_site(&earth);
+        let few = solve_drive(&ahrs, &tracker[..100], &opts).unwrap_err();
+        assert!(
+            matches!(few, DriveError::TooFewFixes { fixes: 100, .. }),
+            "{few}"
+        );
+        tracker.swap(10, 11);
+        let unsorted = solve_drive(&ahrs, &tracker, &opts).unwrap_err();
+        assert_eq!(
+            unsorted,
+            DriveError::Unsorted {
+                source: DriveSource::Tracker,
+                index: 11
+            }
+        );
+    }
+}
