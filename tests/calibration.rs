@@ -20,9 +20,13 @@ use trackfuse_core::conventions::{Table2Angles, rotation_angle_between};
 
 fn args(input: &Path, output: &Path, method: Method) -> CalibrateArgs {
     CalibrateArgs {
-        input: input.to_path_buf(),
+        input: Some(input.to_path_buf()),
         output: output.to_path_buf(),
         method,
+        ahrs: None,
+        tracker: None,
+        config: None,
+        station: "drive".into(),
         report: None,
         target: None,
         rigid_tolerance_mm: 0.5,
@@ -875,8 +879,15 @@ fn align_toml_loads_in_the_daemon_config_with_full_precision() {
         }
         // At least 12 significant digits: the file keeps the estimate.
         let (c_t_b, estimate) = match method {
-            Method::Joint => (file.body.c_t_b_matrix(), out.joint.as_ref().unwrap().c_t_b),
-            Method::Paper => (file.body.c_t_b_matrix(), out.paper.as_ref().unwrap().c_t_b),
+            Method::Joint => (
+                file.body.as_ref().unwrap().c_t_b_matrix(),
+                out.joint.as_ref().unwrap().c_t_b,
+            ),
+            Method::Paper => (
+                file.body.as_ref().unwrap().c_t_b_matrix(),
+                out.paper.as_ref().unwrap().c_t_b,
+            ),
+            Method::Drive => unreachable!("a session method"),
         };
         assert!((c_t_b - estimate).amax() < 1e-12);
         assert_eq!(file.stations.len(), 2);
@@ -886,7 +897,7 @@ fn align_toml_loads_in_the_daemon_config_with_full_precision() {
             assert!(st.sigma_deg.yaw > 0.0 && st.sigma_deg.pitch > 0.0 && st.sigma_deg.roll > 0.0);
         }
         if method == Method::Paper {
-            assert!(file.body.orthogonality_residual > 1e-4);
+            assert!(file.body.as_ref().unwrap().orthogonality_residual > 1e-4);
             assert!(out.listing.contains("Table 2") && out.listing.contains("Table 3"));
             assert!(out.listing.contains("misalign"));
         }
@@ -982,7 +993,7 @@ fn another_target_geometry_through_the_target_file() {
         let mut a = args(&input, &dir.join("A.toml"), method);
         a.target = Some(target.clone());
         let out = calibrate(&a).unwrap();
-        let c_t_b = out.alignment.body.c_t_b_matrix();
+        let c_t_b = out.alignment.body.as_ref().unwrap().c_t_b_matrix();
         assert!(
             rotation_angle_between(&c_t_b, &sim.truth.c_t_b) < 1e-9,
             "{method:?}"

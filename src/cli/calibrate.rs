@@ -1,13 +1,14 @@
 //! `trackfuse calibrate --input SESSION.csv --output ALIGN.toml
 //! [--method joint|paper] [--report REPORT.svg] [--target TARGET.toml]`:
 //! `C_t^b` and every station's `C_g^n` from a calibration session
-//! (formats and method in `docs/calibration.md`).
+//! (formats and method in `docs/calibration.md`); `--method drive` takes a
+//! drive's A.csv and T.csv instead (`calibrate_drive.rs`).
 
+use super::calibrate_output::{alignment_station, fmt_matrix, with_comments};
 use super::calibrate_session::file_error;
 pub use super::calibrate_session::{COLUMNS, ParsedSession, parse_session};
 use crate::config::{
-    AlignmentBody, AlignmentFile, AlignmentMethod, AlignmentStation, AnglesDeg, Bounds,
-    line_column, matrix_to_rows,
+    AlignmentBody, AlignmentFile, AlignmentMethod, Bounds, line_column, matrix_to_rows,
 };
 use crate::error::{CliError, InputError};
 use nalgebra::{Matrix3, Vector3};
@@ -18,7 +19,7 @@ use trackfuse_core::calibration::joint::{JointOptions, JointSolution, OutlierKin
 use trackfuse_core::calibration::paper::{PaperSolution, solve_paper};
 use trackfuse_core::calibration::stats::{AngleStats, table2_statistics};
 use trackfuse_core::calibration::{CalibrationError, TargetGeometry, validate};
-use trackfuse_core::conventions::{Table2Angles, rotation_angle_between};
+use trackfuse_core::conventions::rotation_angle_between;
 
 /// Which estimator `calibrate` runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -27,6 +28,8 @@ pub enum Method {
     Joint,
     /// The paper's turntable method, step by step.
     Paper,
+    /// One station's C_g^n from a drive's A.csv and T.csv.
+    Drive,
 }
 
 impl Method {
@@ -34,6 +37,7 @@ impl Method {
         match self {
             Method::Joint => AlignmentMethod::Joint,
             Method::Paper => AlignmentMethod::Paper,
+            Method::Drive => AlignmentMethod::Drive,
         }
     }
 }
@@ -41,16 +45,46 @@ impl Method {
 /// `trackfuse calibrate`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CalibrateArgs {
-    /// The calibration session (SESSION.csv, docs/calibration.md).
-    #[arg(long, value_name = "SESSION.csv")]
-    pub input: PathBuf,
+    /// The calibration session (SESSION.csv, docs/calibration.md); not
+    /// with --method drive.
+    #[arg(long, value_name = "SESSION.csv", required_unless_present = "ahrs")]
+    pub input: Option<PathBuf>,
     /// Where to write the alignment file.
     #[arg(long, value_name = "ALIGN.toml")]
     pub output: PathBuf,
-    /// Estimator: `joint` (all rows by least squares) or `paper` (the
-    /// paper's turntable method, with its Table 2 / Table 3 listing).
+    /// Estimator: `joint` (all rows by least squares), `paper` (the
+    /// paper's turntable method, with its Table 2 / Table 3 listing) or
+    /// `drive` (C_g^n from a drive's A.csv and T.csv).
     #[arg(long, value_enum, default_value_t = Method::Joint)]
     pub method: Method,
+    /// --method drive: the drive's AHRS recording (A.csv, docs/replay.md).
+    #[arg(
+        long,
+        value_name = "A.csv",
+        required_if_eq("method", "drive"),
+        conflicts_with = "input"
+    )]
+    pub ahrs: Option<PathBuf>,
+    /// --method drive: the drive's tracker recording (T.csv), the beam visible.
+    #[arg(
+        long,
+        value_name = "T.csv",
+        required_if_eq("method", "drive"),
+        conflicts_with = "input"
+    )]
+    pub tracker: Option<PathBuf>,
+    /// --method drive: the config the drive was recorded with: its [site]
+    /// (gravity, Earth rate) and fusion.lever_arm_m's z (not estimated).
+    #[arg(
+        long,
+        value_name = "CONFIG.toml",
+        required_if_eq("method", "drive"),
+        conflicts_with = "input"
+    )]
+    pub config: Option<PathBuf>,
+    /// --method drive: the station name written to ALIGN.toml.
+    #[arg(long, value_name = "NAME", default_value = "drive")]
+    pub station: String,
     /// Also draw an SVG report: circles, residuals per row, per-pose scatter.
     #[arg(long, value_name = "REPORT.svg")]
     pub report: Option<PathBuf>,
@@ -164,52 +198,6 @@ pub struct CalibrationOutput {
     pub paper: Option<PaperSolution>,
     pub joint: Option<JointSolution>,
     pub parsed: ParsedSession,
-}
-
-/// One `[[stations]]` entry; both methods report a station the same way.
-fn alignment_station(
-    name: &str,
-    c_g_n: &Matrix3<f64>,
-    angles: &Table2Angles,
-    sigma_rad: [f64; 3],
-    poses: usize,
-) -> AlignmentStation {
-    let s = sigma_rad.map(f64::to_degrees);
-    AlignmentStation {
-        name: name.to_string(),
-        c_g_n: matrix_to_rows(c_g_n),
-        euler_deg: angles_deg(angles),
-        sigma_deg: AnglesDeg {
-            yaw: s[0],
-            pitch: s[1],
-            roll: s[2],
-        },
-        poses: poses as u32,
-    }
-}
-
-fn angles_deg(a: &Table2Angles) -> AnglesDeg {
-    let d = a.to_deg();
-    AnglesDeg {
-        yaw: d[0],
-        pitch: d[1],
-        roll: d[2],
-    }
-}
-
-fn fmt_matrix(m: &Matrix3<f64>, indent: &str, decimals: usize) -> String {
-    let mut s = String::new();
-    for i in 0..3 {
-        let _ = writeln!(
-            s,
-            "{indent}[ {:>w$.decimals$}  {:>w$.decimals$}  {:>w$.decimals$} ]",
-            m[(i, 0)],
-            m[(i, 1)],
-            m[(i, 2)],
-            w = decimals + 3
-        );
-    }
-    s
 }
 
 /// The paper's Table 2 (each pose's `C_g^n` and its Euler angles) and
@@ -457,6 +445,44 @@ fn outlier_lines(parsed: &ParsedSession, sol: &JointSolution) -> Vec<String> {
         .collect()
 }
 
+/// `--input` of a session method; `--method drive` and the drive's flags
+/// are another command line (clap holds most of this; also for arguments
+/// built in code).
+fn session_path(args: &CalibrateArgs) -> Result<&Path, CliError> {
+    if args.method == Method::Drive {
+        return Err(CliError::Usage(
+            "--method drive reads --ahrs, --tracker and --config, not a session".into(),
+        ));
+    }
+    if args.ahrs.is_some() || args.tracker.is_some() || args.config.is_some() {
+        return Err(CliError::Usage(
+            "--ahrs, --tracker and --config are for --method drive".into(),
+        ));
+    }
+    args.input.as_deref().ok_or_else(|| {
+        CliError::Usage("--input SESSION.csv is required (unless --method drive)".into())
+    })
+}
+
+/// The drive method's arguments.
+pub fn drive_args(args: &CalibrateArgs) -> Result<super::calibrate_drive::DriveArgs, CliError> {
+    match (&args.ahrs, &args.tracker, &args.config) {
+        (Some(a), Some(t), Some(c)) if args.input.is_none() => {
+            Ok(super::calibrate_drive::DriveArgs {
+                ahrs: a.clone(),
+                tracker: t.clone(),
+                config: c.clone(),
+                station: args.station.clone(),
+                report: args.report.is_some(),
+            })
+        }
+        _ => Err(CliError::Usage(
+            "--method drive needs --ahrs A.csv, --tracker T.csv and --config CONFIG.toml, and no --input"
+                .into(),
+        )),
+    }
+}
+
 /// Runs the calibration and prepares every output, writing nothing.
 pub fn calibrate(args: &CalibrateArgs) -> Result<CalibrationOutput, CliError> {
     // Checked by the parser already; also for arguments built in code.
@@ -475,9 +501,10 @@ pub fn calibrate(args: &CalibrateArgs) -> Result<CalibrationOutput, CliError> {
             )));
         }
     }
+    let input = session_path(args)?;
     let target = read_target(args.target.as_deref())?;
-    let text = read_text(&args.input, MAX_SESSION_BYTES)?;
-    let parsed = parse_session(&text, &args.input, &target, args.rigid_tolerance_mm * 1e-3)
+    let text = read_text(input, MAX_SESSION_BYTES)?;
+    let parsed = parse_session(&text, input, &target, args.rigid_tolerance_mm * 1e-3)
         .map_err(CliError::Input)?;
     if let Err(errors) = validate(&parsed.session) {
         let located: Vec<InputError> = errors
@@ -534,11 +561,16 @@ pub fn calibrate_parsed(
                     )
                 })
                 .collect();
-            let body = AlignmentBody {
+            let body = Some(AlignmentBody {
                 c_t_b: matrix_to_rows(&sol.c_t_b),
                 orthogonality_residual: sol.orthogonality_residual,
-            };
+            });
             (body, stations, Some(sol), None)
+        }
+        Method::Drive => {
+            return Err(CliError::Usage(
+                "--method drive reads --ahrs, --tracker and --config, not a session".into(),
+            ));
         }
         Method::Joint => {
             let opts = JointOptions {
@@ -565,10 +597,10 @@ pub fn calibrate_parsed(
                 })
                 .collect();
             // Estimated on SO(3) throughout: there is no raw matrix to project.
-            let body = AlignmentBody {
+            let body = Some(AlignmentBody {
                 c_t_b: matrix_to_rows(&sol.c_t_b),
                 orthogonality_residual: 0.0,
-            };
+            });
             (body, stations, None, Some(sol))
         }
     };
@@ -576,6 +608,7 @@ pub fn calibrate_parsed(
         method: args.method.alignment_method(),
         body,
         stations,
+        drive: None,
     };
     let toml = with_comments(&alignment.to_toml_string(), &comments);
     let report_svg = match &args.report {
@@ -596,35 +629,6 @@ pub fn calibrate_parsed(
     })
 }
 
-/// ALIGN.toml: the alignment file's own header comment (its first line)
-/// first, then `comments` (the session, the outliers left out), then the
-/// rest. Control characters (a newline in a file name, a carriage return
-/// in a station name) would end a comment line or make it invalid TOML, so
-/// they are written as `?`.
-fn with_comments(document: &str, comments: &[String]) -> String {
-    let (head, rest) = match document.split_once('\n') {
-        Some((head, rest)) if head.starts_with('#') => (Some(head), rest),
-        _ => (None, document),
-    };
-    let mut out = String::with_capacity(document.len() + 80 * (comments.len() + 1));
-    if let Some(head) = head {
-        out.push_str(head);
-        out.push('\n');
-    }
-    for c in comments {
-        out.extend(c.chars().map(|ch| {
-            if ch.is_control() && ch != '\t' {
-                '?'
-            } else {
-                ch
-            }
-        }));
-        out.push('\n');
-    }
-    out.push_str(rest);
-    out
-}
-
 fn write_file(path: &Path, contents: &str) -> Result<(), CliError> {
     std::fs::write(path, contents)
         .map_err(|e| CliError::Runtime(anyhow::anyhow!("cannot write {}: {e}", path.display())))
@@ -633,21 +637,35 @@ fn write_file(path: &Path, contents: &str) -> Result<(), CliError> {
 /// `trackfuse calibrate`: reads the session, writes ALIGN.toml (and the
 /// report), prints the listing.
 pub fn run(args: &CalibrateArgs) -> Result<(), CliError> {
-    let mut inputs = vec![("--input", args.input.as_path())];
-    if let Some(t) = &args.target {
-        inputs.push(("--target", t.as_path()));
+    let mut inputs = Vec::new();
+    for (flag, path) in [
+        ("--input", &args.input),
+        ("--target", &args.target),
+        ("--ahrs", &args.ahrs),
+        ("--tracker", &args.tracker),
+        ("--config", &args.config),
+    ] {
+        if let Some(p) = path {
+            inputs.push((flag, p.as_path()));
+        }
     }
     let mut outputs = vec![("--output", args.output.as_path())];
     if let Some(r) = &args.report {
         outputs.push(("--report", r.as_path()));
     }
     super::refuse_overwriting(&outputs, &inputs)?;
-    let out = calibrate(args)?;
-    write_file(&args.output, &out.toml)?;
-    if let (Some(path), Some(svg)) = (&args.report, &out.report_svg) {
+    let (toml, report_svg, listing) = if args.method == Method::Drive {
+        let out = super::calibrate_drive::calibrate_drive(&drive_args(args)?)?;
+        (out.toml, out.report_svg, out.listing)
+    } else {
+        let out = calibrate(args)?;
+        (out.toml, out.report_svg, out.listing)
+    };
+    write_file(&args.output, &toml)?;
+    if let (Some(path), Some(svg)) = (&args.report, &report_svg) {
         write_file(path, svg)?;
     }
-    let mut listing = out.listing;
+    let mut listing = listing;
     let _ = writeln!(listing, "\nwrote {}", args.output.display());
     if let Some(path) = &args.report {
         let _ = writeln!(listing, "wrote {}", path.display());

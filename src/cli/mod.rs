@@ -1,6 +1,9 @@
 //! The command line: one binary, subcommands (`docs/trackfuse.1.md`).
 
 pub mod calibrate;
+pub mod calibrate_drive;
+pub mod calibrate_drive_report;
+pub mod calibrate_output;
 pub mod calibrate_report;
 pub mod calibrate_session;
 pub mod check_config;

@@ -19,6 +19,8 @@ pub enum AlignmentMethod {
     Joint,
     /// The paper's step-by-step procedure.
     Paper,
+    /// One station's C_g^n from a drive (no C_t^b; a `[drive]` table).
+    Drive,
 }
 
 impl AlignmentMethod {
@@ -26,6 +28,7 @@ impl AlignmentMethod {
         match self {
             AlignmentMethod::Joint => "joint",
             AlignmentMethod::Paper => "paper",
+            AlignmentMethod::Drive => "drive",
         }
     }
 }
@@ -37,8 +40,29 @@ impl AlignmentMethod {
 #[serde(deny_unknown_fields)]
 pub struct AlignmentFile {
     pub method: AlignmentMethod,
-    pub body: AlignmentBody,
+    /// `C_t^b`: from the turntable methods; a drive does not estimate it.
+    pub body: Option<AlignmentBody>,
     pub stations: Vec<AlignmentStation>,
+    /// What a drive found besides `C_g^n` (method `drive` only).
+    pub drive: Option<AlignmentDrive>,
+}
+
+/// `[drive]`: the by-products of `calibrate --method drive`, each with its
+/// 1-sigma uncertainty.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlignmentDrive {
+    /// The reflector relative to the accelerometer centre, in b, m (what
+    /// `fusion.lever_arm_m` takes); z as given, not estimated (sigma 0).
+    pub lever_arm_m: [f64; 3],
+    pub lever_arm_sigma_m: [f64; 3],
+    /// The accelerometer bias in b, m/s^2.
+    pub accel_bias_mps2: [f64; 3],
+    pub accel_bias_sigma_mps2: [f64; 3],
+    /// A fix stamped t saw the reflector at t minus this, ms: to add to
+    /// `tracker.latency_ms`.
+    pub time_offset_ms: f64,
+    pub time_offset_sigma_ms: f64,
 }
 
 /// `[body]`: the target-board-to-body rotation.
@@ -99,9 +123,10 @@ mod raw {
     #[derive(Debug, Deserialize)]
     #[serde(deny_unknown_fields)]
     pub struct AlignmentFile {
-        pub method: AlignmentMethod,
-        pub body: Body,
+        pub method: Spanned<AlignmentMethod>,
+        pub body: Option<Spanned<Body>>,
         pub stations: Vec<Station>,
+        pub drive: Option<Spanned<super::AlignmentDrive>>,
     }
 
     #[derive(Debug, Deserialize)]
@@ -119,6 +144,52 @@ mod raw {
         pub euler_deg: AnglesDeg,
         pub sigma_deg: AnglesDeg,
         pub poses: u32,
+    }
+}
+
+/// The turntable methods write `[body]` and no `[drive]`; a drive the
+/// other way round.
+fn check_method_tables(c: &mut Checker<'_>, raw: &raw::AlignmentFile, method: AlignmentMethod) {
+    let span = raw.method.span();
+    match (method, &raw.body, &raw.drive) {
+        (AlignmentMethod::Drive, Some(body), _) => c.push(
+            body.span(),
+            "body",
+            "a drive does not estimate C_t^b; method \"drive\" has no [body]".to_string(),
+        ),
+        (AlignmentMethod::Drive, None, None) => c.push(
+            span,
+            "drive",
+            "missing; method \"drive\" needs a [drive] table".to_string(),
+        ),
+        (AlignmentMethod::Joint | AlignmentMethod::Paper, None, _) => c.push(
+            span,
+            "body",
+            format!("missing; method {:?} needs a [body] table", method.as_str()),
+        ),
+        (AlignmentMethod::Joint | AlignmentMethod::Paper, Some(_), Some(drive)) => c.push(
+            drive.span(),
+            "drive",
+            format!("only for method \"drive\", not {:?}", method.as_str()),
+        ),
+        _ => {}
+    }
+    if let Some(d) = &raw.drive {
+        let d = d.get_ref();
+        let numbers = d
+            .lever_arm_m
+            .iter()
+            .chain(&d.lever_arm_sigma_m)
+            .chain(&d.accel_bias_mps2)
+            .chain(&d.accel_bias_sigma_mps2)
+            .chain([&d.time_offset_ms, &d.time_offset_sigma_ms]);
+        if numbers.into_iter().any(|v| !v.is_finite()) {
+            c.push(
+                raw.drive.as_ref().map_or(0..0, Spanned::span),
+                "drive",
+                "every value must be a finite number".to_string(),
+            );
+        }
     }
 }
 
@@ -145,18 +216,27 @@ impl AlignmentFile {
                 None => [[0.0; 3]; 3],
             }
         }
-        let c_t_b = keep(&mut c, &raw.body.c_t_b, "body.c_t_b");
-        let res = &raw.body.orthogonality_residual;
-        if !(res.get_ref().is_finite() && *res.get_ref() >= 0.0) {
-            c.push(
-                res.span(),
-                "body.orthogonality_residual",
-                format!(
-                    "{} is out of range; expected a finite number >= 0",
-                    res.get_ref()
-                ),
-            );
-        }
+        let body = raw.body.as_ref().map(|b| {
+            let b = b.get_ref();
+            let c_t_b = keep(&mut c, &b.c_t_b, "body.c_t_b");
+            let res = &b.orthogonality_residual;
+            if !(res.get_ref().is_finite() && *res.get_ref() >= 0.0) {
+                c.push(
+                    res.span(),
+                    "body.orthogonality_residual",
+                    format!(
+                        "{} is out of range; expected a finite number >= 0",
+                        res.get_ref()
+                    ),
+                );
+            }
+            AlignmentBody {
+                c_t_b,
+                orthogonality_residual: *res.get_ref(),
+            }
+        });
+        let method = *raw.method.get_ref();
+        check_method_tables(&mut c, &raw, method);
         if raw.stations.is_empty() {
             c.push(
                 0..0,
@@ -189,14 +269,11 @@ impl AlignmentFile {
                 poses: st.poses,
             });
         }
-        let body = AlignmentBody {
-            c_t_b,
-            orthogonality_residual: *res.get_ref(),
-        };
         c.finish(AlignmentFile {
-            method: raw.method,
+            method,
             body,
             stations,
+            drive: raw.drive.map(Spanned::into_inner),
         })
     }
 
@@ -214,15 +291,13 @@ impl AlignmentFile {
     /// round-trip precision.
     pub fn to_toml_string(&self) -> String {
         use std::fmt::Write;
-        fn value<T: Serialize + ?Sized>(v: &T) -> String {
-            let mut s = String::new();
-            // Serialising plain numbers, strings and arrays cannot fail.
-            let _ = v.serialize(toml::ser::ValueSerializer::new(&mut s));
-            s
-        }
+
         // A matrix one row per line, so that a diff shows which row moved.
         let matrix = |m: &[[f64; 3]; 3]| {
-            let rows: Vec<String> = m.iter().map(|r| format!("    {},\n", value(r))).collect();
+            let rows: Vec<String> = m
+                .iter()
+                .map(|r| format!("    {},\n", toml_value(r)))
+                .collect();
             format!("[\n{}]", rows.concat())
         };
         let mut s = String::new();
@@ -230,33 +305,89 @@ impl AlignmentFile {
             s,
             "# trackfuse alignment file, written by `trackfuse calibrate`."
         );
-        let _ = writeln!(s, "method = {}", value(self.method.as_str()));
-        let _ = writeln!(s, "\n[body]");
-        let _ = writeln!(s, "# C_t^b by rows, a proper rotation.");
-        let _ = writeln!(s, "c_t_b = {}", matrix(&self.body.c_t_b));
-        let _ = writeln!(
-            s,
-            "# Orthogonality residual of the raw estimate, before projection."
-        );
-        let _ = writeln!(
-            s,
-            "orthogonality_residual = {}",
-            value(&self.body.orthogonality_residual)
-        );
+        let _ = writeln!(s, "method = {}", toml_value(self.method.as_str()));
+        if let Some(body) = &self.body {
+            let _ = writeln!(s, "\n[body]");
+            let _ = writeln!(s, "# C_t^b by rows, a proper rotation.");
+            let _ = writeln!(s, "c_t_b = {}", matrix(&body.c_t_b));
+            let _ = writeln!(
+                s,
+                "# Orthogonality residual of the raw estimate, before projection."
+            );
+            let _ = writeln!(
+                s,
+                "orthogonality_residual = {}",
+                toml_value(&body.orthogonality_residual)
+            );
+        }
+        if let Some(d) = &self.drive {
+            write_drive(&mut s, d);
+        }
         for st in &self.stations {
             let _ = writeln!(s, "\n[[stations]]");
-            let _ = writeln!(s, "name = {}", value(st.name.as_str()));
+            let _ = writeln!(s, "name = {}", toml_value(st.name.as_str()));
             let _ = writeln!(s, "# C_g^n by rows, a proper rotation.");
             let _ = writeln!(s, "c_g_n = {}", matrix(&st.c_g_n));
             let _ = writeln!(
                 s,
                 "# Its Table 2 angles (paper-notes.md) and their 1-sigma uncertainty, degrees."
             );
-            let _ = writeln!(s, "euler_deg = {}", value(&st.euler_deg));
-            let _ = writeln!(s, "sigma_deg = {}", value(&st.sigma_deg));
-            let _ = writeln!(s, "# Pose rows used (0: C_g^n from the turntable rows).");
+            let _ = writeln!(s, "euler_deg = {}", toml_value(&st.euler_deg));
+            let _ = writeln!(s, "sigma_deg = {}", toml_value(&st.sigma_deg));
+            let _ = writeln!(
+                s,
+                "{}",
+                if self.method == AlignmentMethod::Drive {
+                    "# Pose rows used (0: C_g^n from a drive)."
+                } else {
+                    "# Pose rows used (0: C_g^n from the turntable rows)."
+                }
+            );
             let _ = writeln!(s, "poses = {}", st.poses);
         }
         s
     }
+}
+
+/// `[drive]` in the layout of `docs/calibration.md`, "ALIGN.toml".
+fn write_drive(s: &mut String, d: &AlignmentDrive) {
+    use std::fmt::Write;
+
+    let _ = writeln!(s, "\n[drive]");
+    let _ = writeln!(
+        s,
+        "# The reflector relative to the accelerometer centre, in b, m (fusion.lever_arm_m),\n# and its 1-sigma; z as given to calibrate, not estimated."
+    );
+    let _ = writeln!(s, "lever_arm_m = {}", toml_value(&d.lever_arm_m));
+    let _ = writeln!(
+        s,
+        "lever_arm_sigma_m = {}",
+        toml_value(&d.lever_arm_sigma_m)
+    );
+    let _ = writeln!(s, "# The accelerometer bias in b, m/s^2, and its 1-sigma.");
+    let _ = writeln!(s, "accel_bias_mps2 = {}", toml_value(&d.accel_bias_mps2));
+    let _ = writeln!(
+        s,
+        "accel_bias_sigma_mps2 = {}",
+        toml_value(&d.accel_bias_sigma_mps2)
+    );
+    let _ = writeln!(
+        s,
+        "# A fix stamped t saw the reflector at t minus this (add it to tracker.latency_ms), ms."
+    );
+    let _ = writeln!(s, "time_offset_ms = {}", toml_value(&d.time_offset_ms));
+    let _ = writeln!(
+        s,
+        "time_offset_sigma_ms = {}",
+        toml_value(&d.time_offset_sigma_ms)
+    );
+}
+
+/// One value as TOML, through the toml value serializer: strings escaped,
+/// floats with full round-trip precision.
+fn toml_value<T: Serialize + ?Sized>(v: &T) -> String {
+    let mut s = String::new();
+    // Serialising plain numbers, strings and arrays cannot fail.
+    let _ = v.serialize(toml::ser::ValueSerializer::new(&mut s));
+    s
 }

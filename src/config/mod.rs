@@ -61,7 +61,7 @@ use diagnostics::{Checker, file_error, toml_error};
 pub use ahrs::{AhrsConfig, mounting_toml, parse_mounting};
 pub use alignment::{AlignmentConfig, AlignmentSource};
 pub use alignment_file::{
-    AlignmentBody, AlignmentFile, AlignmentMethod, AlignmentStation, AnglesDeg,
+    AlignmentBody, AlignmentDrive, AlignmentFile, AlignmentMethod, AlignmentStation, AnglesDeg,
 };
 pub use diagnostics::line_column;
 pub use fusion::{FusionConfig, STANDARD_GRAVITY};

@@ -41,7 +41,7 @@ impl Default for SimulatorConfig {
 /// that it can check a name without the simulator; `sim::scenario`'s
 /// `SCENARIOS` gives each a description, and a test there keeps the two
 /// the same.
-pub const SCENARIO_NAMES: [&str; 7] = [
+pub const SCENARIO_NAMES: [&str; 8] = [
     "agv",
     "installation",
     "demo",
@@ -49,6 +49,7 @@ pub const SCENARIO_NAMES: [&str; 7] = [
     "curves",
     "outliers",
     "golden",
+    "calibration-drive",
 ];
 
 /// `[simulator]`: the scenario by name, every other key its default unless

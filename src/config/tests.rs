@@ -611,11 +611,12 @@ fn sample_alignment() -> AlignmentFile {
     };
     AlignmentFile {
         method: AlignmentMethod::Joint,
-        body: AlignmentBody {
+        body: Some(AlignmentBody {
             c_t_b: matrix_to_rows(&body),
             orthogonality_residual: 0.0051,
-        },
+        }),
         stations: vec![station("hall-a", &a, 12), station("hall \"b\"", &b, 0)],
+        drive: None,
     }
 }
 

@@ -231,7 +231,7 @@ impl Imperfections {
 /// The scenario names `simulate --scenario` accepts, with a description.
 /// The names are also `config::SCENARIO_NAMES`, the list the config checks
 /// `simulator.scenario` against (a test below keeps the two the same).
-pub const SCENARIOS: [(&str, &str); 7] = [
+pub const SCENARIOS: [(&str, &str); 8] = [
     (
         "agv",
         "AGV at 1.5 m/s with stops, realistic sensors, occlusions of 0.5 to 8 s (330 s)",
@@ -262,6 +262,12 @@ pub const SCENARIOS: [(&str, &str); 7] = [
         "golden",
         "14 s of the agv scenario for the golden replay suite: at rest, moving, \
          a 1.5 s beam break, a 0.6 s silent occlusion, a 50 mm outlier",
+    ),
+    (
+        "calibration-drive",
+        "a drive to rehearse `calibrate --method drive`: figure eights turning both ways, \
+         starts and stops, the beam visible, AHRS at 400 Hz with the calibration \
+         sessions' attitude noise, 3 ms of tracker latency (180 s)",
     ),
 ];
 
@@ -308,6 +314,42 @@ fn agv_trajectory() -> Trajectory {
     }
 }
 
+/// Figure eights of 8 m by 4 m (loops of about 1.5 m radius, so turns of
+/// both senses with up to 1 m/s^2 of centripetal acceleration), with a stop
+/// every 30 s or so and speed changes between.
+fn calibration_drive_trajectory() -> Trajectory {
+    Trajectory {
+        path: Lissajous {
+            ax: 4.0,
+            wx: 0.25,
+            phx: 0.0,
+            ay: 2.0,
+            wy: 0.5,
+            phy: 0.0,
+        },
+        speed: SpeedProfile {
+            initial_rate: 0.0,
+            changes: vec![
+                (2.0, 2.0, 1.2),
+                (25.0, 1.5, 0.0),
+                (28.0, 1.5, 1.5),
+                (50.0, 2.0, 0.8),
+                (60.0, 1.5, 0.0),
+                (63.0, 2.0, 1.3),
+                (90.0, 1.5, 0.0),
+                (93.0, 1.5, 1.5),
+                (115.0, 2.0, 0.9),
+                (125.0, 1.5, 0.0),
+                (128.0, 2.0, 1.4),
+                (155.0, 1.5, 0.0),
+                (158.0, 2.0, 1.2),
+                (176.0, 2.0, 0.0),
+            ],
+        },
+        wobble: agv_trajectory().wobble,
+    }
+}
+
 fn curves_trajectory() -> Trajectory {
     Trajectory {
         // Up to about 21 m/s on curves of 100 m to 300 m radius.
@@ -344,6 +386,7 @@ impl Scenario {
             "golden" => Self::golden(base),
             "outliers" => Self::outliers(base),
             "curves" => Self::curves(base),
+            "calibration-drive" => Self::calibration_drive(base),
             _ => return None,
         };
         Some(s)
@@ -486,6 +529,42 @@ impl Scenario {
                 kind: OcclusionKind::Lost,
             }],
             max_dead_reckoning_s: 60.0,
+            ..base
+        }
+    }
+
+    /// `calibration-drive`: what `calibrate --method drive` needs, at the
+    /// station of the simulated calibration session of the same seed
+    /// (`sim::session`, its pose station's `C_g^n`), so that the drive and
+    /// the turntable methods are compared on the same site. The AHRS has the
+    /// session simulator's attitude noise (0.05 deg tilt, 0.1 deg heading,
+    /// white) at 400 Hz, the realistic accelerometer; the tracker 15 um +
+    /// 5 um/m at 100 Hz, 3 ms late.
+    fn calibration_drive(base: Self) -> Self {
+        let spec = super::session::SessionSimSpec::paper(base.seed);
+        let session = super::session::simulate_session(&spec);
+        let c_g_n = session
+            .truth
+            .c_g_n(&spec.pose_station)
+            .unwrap_or_else(paper_alignment);
+        Self {
+            duration_s: 180.0,
+            c_g_n,
+            // The drive's centre 8 m east and 4 m north of the tracker
+            // (in g), the floor 0.8 m below its head.
+            origin_n: c_g_n * Vector3::new(8.0, 4.0, -0.8),
+            trajectory: calibration_drive_trajectory(),
+            sensors: SensorSpec {
+                ahrs_rate_hz: 400.0,
+                tilt_noise_deg: 0.05,
+                heading_noise_deg: 0.1,
+                tilt_wander_deg: 0.0,
+                ..SensorSpec::realistic()
+            },
+            imperfections: Imperfections {
+                tracker_latency_s: 0.003,
+                ..Imperfections::none()
+            },
             ..base
         }
     }

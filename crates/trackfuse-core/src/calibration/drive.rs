@@ -905,6 +905,21 @@ pub struct DriveSolution {
     pub manoeuvres: Manoeuvres,
 }
 
+impl DriveSolution {
+    /// Each kind of stretch's number of windows and its share of what is
+    /// known of yaw, pitch and roll (the windows' shares summed).
+    pub fn shares_by_kind(&self) -> Vec<(WindowKind, usize, [f64; 3])> {
+        WindowKind::ALL
+            .iter()
+            .map(|&k| {
+                let ws: Vec<_> = self.windows.iter().filter(|w| w.kind == k).collect();
+                let share = std::array::from_fn(|i| ws.iter().map(|w| w.share[i]).sum());
+                (k, ws.len(), share)
+            })
+            .collect()
+    }
+}
+
 /// Table 2 angles of `exp(theta) C` and their Jacobian in theta.
 fn angle_jacobian(c: &Matrix3<f64>) -> Matrix3<f64> {
     let h = 1e-6;
