@@ -642,6 +642,53 @@ fn alignment_file_round_trips_with_full_precision() {
     );
 }
 
+/// A drive's file: no `[body]`, a `[drive]` table.
+fn sample_drive_alignment() -> AlignmentFile {
+    let mut af = sample_alignment();
+    af.method = AlignmentMethod::Drive;
+    af.body = None;
+    af.stations.truncate(1);
+    af.stations[0].poses = 0;
+    af.drive = Some(AlignmentDrive {
+        lever_arm_m: [0.1199, 0.2501, 0.9],
+        lever_arm_sigma_m: [2.4e-4, 2.0e-4, 0.0],
+        accel_bias_mps2: [0.0123, -0.0486, -0.0055],
+        accel_bias_sigma_mps2: [1.1e-4, 1.0e-4, 8.4e-5],
+        time_offset_ms: 3.124,
+        time_offset_sigma_ms: 0.172,
+    });
+    af
+}
+
+#[test]
+fn a_drive_alignment_file_round_trips_and_its_tables_are_checked() {
+    let af = sample_drive_alignment();
+    let text = af.to_toml_string();
+    let back = AlignmentFile::parse(&text, Path::new("ALIGN.toml"))
+        .unwrap_or_else(|e| panic!("{e:?}\n{text}"));
+    assert_eq!(back, af, "{text}");
+    assert!(
+        !text.contains("[body]")
+            && text.contains("\n[drive]\n")
+            && text.contains("\nlever_arm_m = ["),
+        "{text}"
+    );
+    // A turntable method needs [body]; a drive refuses one and needs [drive].
+    let field = |text: &str| {
+        let e = AlignmentFile::parse(text, Path::new("ALIGN.toml")).unwrap_err();
+        (e[0].field.clone(), e[0].message.clone())
+    };
+    let joint = text.replace("method = \"drive\"", "method = \"joint\"");
+    assert_eq!(field(&joint).0, "body");
+    let no_drive = text[..text.find("[drive]").unwrap()].to_string()
+        + &text[text.find("[[stations]]").unwrap()..];
+    assert_eq!(field(&no_drive).0, "drive");
+    let with_body = sample_alignment()
+        .to_toml_string()
+        .replace("method = \"joint\"", "method = \"drive\"");
+    assert!(field(&with_body).1.contains("has no [body]"));
+}
+
 #[test]
 fn config_loads_a_station_from_a_relative_alignment_file() {
     let dir = scratch_dir("relative");
