@@ -17,10 +17,11 @@ use trackfuse_core::conventions::rotation_angle_between;
 use trackfuse_core::earth::Earth;
 use trackfuse_core::samples::{AhrsSample, TrackerReport};
 
-/// The most AHRS samples (or tracker reports) read: 4 million is close to
-/// three hours at 400 Hz, far more than a calibration drive, and what the
-/// solver holds in memory stays under 1 GB.
-pub const MAX_DRIVE_ROWS: usize = 4_000_000;
+/// The most AHRS samples (or tracker reports) read: 2 million is 83
+/// minutes at 400 Hz, far more than a calibration drive, and what the
+/// solver holds in memory (about 380 bytes per AHRS sample) stays under
+/// 1 GB.
+pub const MAX_DRIVE_ROWS: usize = 2_000_000;
 
 /// What `calibrate --method drive` is given.
 #[derive(Debug, Clone)]

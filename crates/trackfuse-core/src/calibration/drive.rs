@@ -13,25 +13,30 @@
 //!
 //! with `P = double integral of (C_b^g f + g_vec)` and `M = double integral
 //! of C_b^g` over the AHRS samples (exact for a specific force and attitude
-//! linear between samples), `R = C_b^g` at the fix, `l` the lever arm in b,
-//! `S = integral of z` (the Coriolis term, from the tracker's own track),
+//! linear between samples), `R = C_b^g` at the fix (a local quadratic fit
+//! of the angles), `l` the lever arm in b, `S` the integral of the
+//! accelerometer centre's position (the Coriolis term, from the tracker's
+//! own track),
 //! `v_k` the tracker's velocity, and an unknown position `p0_w` and velocity
 //! `v0_w` per window of `window_s` seconds. The windows bound what the
 //! integrated AHRS noise can drift; `p0_w` and `v0_w` enter linearly and are
 //! removed exactly by projecting every quantity of a window onto the
-//! complement of `[1, tau]` (variable projection). What is left is 10
-//! unknowns: a rotation perturbation of `C_g^n` (in n, `C <- exp(theta) C`),
-//! `b`, `l` and `dt`, found by Gauss-Newton from a closed-form start.
+//! complement of `[1, tau]` (variable projection). What is left is 9
+//! unknowns ([`PARAMS`]): a rotation perturbation of `C_g^n` (in n, `C <-
+//! exp(theta) C`), `b`, the horizontal components of `l` and `dt`, found by
+//! Gauss-Newton from a closed-form start.
 //!
 //! Sigmas. The residuals of a window are correlated (integrated noise), those
 //! of different windows are not, so the covariance is the cluster-robust
-//! sandwich `H^-1 (sum_w g_w g_w^T) H^-1 G / (G - 10)` with the windows as
+//! sandwich `H^-1 (sum_w g_w g_w^T) H^-1 G / (G - 9)` with the windows as
 //! clusters: it takes the residuals as they are, whatever their correlation.
 //!
-//! Observability. Tilt comes from gravity, heading from horizontal
-//! accelerations; the bias turns with the vehicle and so separates from the
-//! tilt only if the vehicle turns; at steady speed in turns of one sense the
-//! heading error looks like a bias along the track. A drive that lacks one
+//! Observability. The tilt of `C_g^n` shows in how the horizontal motion
+//! the AHRS integrates appears vertically in n, its heading in how it turns:
+//! both need horizontal accelerations. The bias turns with the vehicle and
+//! so separates from the AHRS's tilt only if the vehicle turns; at steady
+//! speed in turns of one sense the heading error looks like a bias along
+//! the track. A drive that lacks one
 //! of these manoeuvres is refused before solving ([`Manoeuvres`]), and a
 //! solution whose sigmas are still large is refused after.
 
@@ -376,8 +381,9 @@ where
     (next1, next2)
 }
 
-/// The integrals at `s` into the interval starting at sample `j` of
-/// length `h`: `(i1, i2)` of `x` linear from `x0` to `x1`.
+/// `x` and its integrals `(x, i1, i2)` at `s` into an interval of length
+/// `h` over which `x` goes linearly from `x0` to `x1`, the integrals
+/// starting from `i1`, `i2` at its start.
 fn integrate_part<T>(x0: T, x1: T, i1: T, i2: T, h: f64, s: f64) -> (T, T, T)
 where
     T: Copy
@@ -1016,12 +1022,21 @@ pub fn solve_drive(
         dt: 0.0,
     };
     let (state, iterations) = gauss_newton(start, &fixes, &windows, &opts.earth_rate_g)?;
-    let mut sol = solution(&state, &fixes, &windows, opts, ahrs)?;
-    sol.start_c_g_n = start_c_g_n;
-    sol.iterations = iterations;
-    sol.manoeuvres = manoeuvres;
+    let how = HowSolved {
+        start_c_g_n,
+        iterations,
+        manoeuvres,
+    };
+    let sol = solution(&state, &fixes, &windows, opts, ahrs, how)?;
     check_determined(&sol, opts)?;
     Ok(sol)
+}
+
+/// What the solution reports of how it was found.
+struct HowSolved {
+    start_c_g_n: Matrix3<f64>,
+    iterations: usize,
+    manoeuvres: Manoeuvres,
 }
 
 /// The covariance (cluster-robust sandwich over the windows), the sigmas,
@@ -1032,6 +1047,7 @@ fn solution(
     windows: &[WindowRange],
     opts: &DriveOptions,
     ahrs: &[AhrsSample],
+    how: HowSolved,
 ) -> Result<DriveSolution, DriveError> {
     let normals = window_normals(state, fixes, windows, &opts.earth_rate_g);
     let h: ParamMatrix = normals.iter().map(|n| n.0).sum();
@@ -1096,13 +1112,13 @@ fn solution(
         time_offset_s: state.dt,
         time_offset_sigma_s: sd(8),
         covariance,
-        start_c_g_n: state.c_g_n,
-        iterations: 0,
+        start_c_g_n: how.start_c_g_n,
+        iterations: how.iterations,
         windows: drive_windows,
         residuals,
         rms,
         fixes_used: fixes.len(),
-        manoeuvres: Manoeuvres::default(),
+        manoeuvres: how.manoeuvres,
     })
 }
 
