@@ -323,6 +323,7 @@ fn the_binary_refuses_unobservable_drives_and_bad_input_with_exit_2() {
     let dir = scratch("drive-refusals");
     write_scenario(&straight(), &dir.join("straight")).unwrap();
     let (code, _, stderr) = calibrate_drive(&dir.join("straight"), &[]);
+    println!("straight drive: {stderr}");
     assert_eq!(code, 2, "{stderr}");
     assert!(
         stderr.contains("straight/A.csv and")
@@ -335,6 +336,7 @@ fn the_binary_refuses_unobservable_drives_and_bad_input_with_exit_2() {
 
     write_scenario(&standing(), &dir.join("standing")).unwrap();
     let (code, _, stderr) = calibrate_drive(&dir.join("standing"), &[]);
+    println!("standing still: {stderr}");
     assert_eq!(code, 2, "{stderr}");
     assert!(
         stderr.contains("standing/T.csv: no motion") && stderr.contains("standing still"),
@@ -374,9 +376,24 @@ fn the_binary_refuses_unobservable_drives_and_bad_input_with_exit_2() {
 fn the_command_line_needs_the_inputs_of_its_method() {
     let dir = scratch("drive-usage");
     let out = dir.join("ALIGN.toml");
-    // A session method without --input, a drive without --ahrs: usage
-    // errors, exit 2.
+    // A session method without --input, a drive without --ahrs, a drive
+    // with --input, drive flags without the drive, an output over an
+    // input: usage errors, exit 2.
+    let ahrs = dir.join("A.csv");
     for args in [
+        vec![
+            "calibrate",
+            "--method",
+            "drive",
+            "--ahrs",
+            s(&ahrs),
+            "--tracker",
+            "T.csv",
+            "--config",
+            "C.toml",
+            "--output",
+            s(&ahrs),
+        ],
         vec!["calibrate", "--output", s(&out)],
         vec!["calibrate", "--method", "drive", "--output", s(&out)],
         vec![
