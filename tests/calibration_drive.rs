@@ -61,6 +61,8 @@ struct Figures {
     time_offset_ms: Vec<f64>,
     time_offset_normalized: Vec<f64>,
     sigma_deg: [Vec<f64>; 3],
+    /// The largest window's residual RMS over the median window's.
+    window_ratio: Vec<f64>,
 }
 
 impl Figures {
@@ -92,6 +94,10 @@ impl Figures {
             self.bias_ug.push(e.abs() / 9.806_65 * 1e6);
             self.bias_normalized.push(e / sol.accel_bias_sigma[i]);
         }
+        let mut rms: Vec<f64> = sol.windows.iter().map(|w| w.rms).collect();
+        rms.sort_by(f64::total_cmp);
+        self.window_ratio
+            .push(rms[rms.len() - 1] / rms[rms.len() / 2]);
         let dt = sol.time_offset_s - scenario.imperfections.tracker_latency_s;
         self.time_offset_ms.push(dt.abs() * 1e3);
         self.time_offset_normalized
@@ -115,6 +121,7 @@ fn simulated_drives_meet_the_targets_with_honest_sigmas() {
         let scenario = Scenario::by_name(SCENARIO, seed).unwrap();
         let (sol, bias) = solve(&scenario);
         let sol = sol.unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+        assert!(sol.left_out.is_empty(), "seed {seed}: {:?}", sol.left_out);
         f.add(&scenario, &sol, &bias);
     }
     let p95 = quantile(&f.c_g_n_deg, 0.95);
@@ -148,6 +155,10 @@ fn simulated_drives_meet_the_targets_with_honest_sigmas() {
         max(&f.time_offset_ms),
         rms(&f.time_offset_normalized)
     );
+    println!(
+        "  largest window residual RMS / median: up to {:.2}",
+        max(&f.window_ratio)
+    );
     assert!(p95 <= 0.074, "C_g^n 95th percentile {p95} deg");
     assert!(max(&f.lever_mm) <= 2.0, "lever arm {} mm", max(&f.lever_mm));
     for (name, z) in ["yaw", "pitch", "roll"].iter().zip(z) {
@@ -160,6 +171,24 @@ fn simulated_drives_meet_the_targets_with_honest_sigmas() {
     ] {
         assert!((0.5..=1.8).contains(&z), "{name}: error / sigma RMS {z}");
     }
+}
+
+#[test]
+fn a_gross_tracker_error_leaves_its_window_out() {
+    let mut scenario = Scenario::by_name(SCENARIO, 11).unwrap();
+    scenario.sensors.outliers = vec![(60.3, nalgebra::Vector3::new(0.05, 0.0, 0.0))];
+    let (sol, _) = solve(&scenario);
+    let sol = sol.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(sol.left_out.len(), 1, "{:?}", sol.left_out);
+    let w = sol.left_out[0];
+    println!(
+        "left out: {w:?}, {:.1} times the median",
+        w.rms / w.median_rms
+    );
+    assert!(w.start_s <= 60.3 && 60.3 <= w.end_s, "{w:?}");
+    assert!(w.rms > 6.0 * w.median_rms);
+    let e = rotation_angle_between(&sol.c_g_n, &scenario.c_g_n).to_degrees();
+    assert!(e < 0.074, "{e} deg");
 }
 
 /// The calibration drive's scenario with another trajectory, 60 s.

@@ -161,7 +161,7 @@ pub fn calibrate_recording(
             time_offset_sigma_ms: sol.time_offset_sigma_s * 1e3,
         }),
     };
-    let comments = vec![format!(
+    let mut comments = vec![format!(
         "# drive {} ({} samples) and {} ({} fixes used in {} windows), method drive",
         ahrs.display(),
         rec.ahrs.len(),
@@ -169,6 +169,9 @@ pub fn calibrate_recording(
         sol.fixes_used,
         sol.windows.len()
     )];
+    for line in left_out_lines(&sol) {
+        comments.push(format!("# window left out: {line}"));
+    }
     let toml = with_comments(&alignment.to_toml_string(), &comments);
     let mut listing = String::new();
     let _ = writeln!(
@@ -196,6 +199,23 @@ pub fn calibrate_recording(
     })
 }
 
+/// The windows left out as outliers, one line each.
+fn left_out_lines(sol: &DriveSolution) -> Vec<String> {
+    sol.left_out
+        .iter()
+        .map(|w| {
+            format!(
+                "{:.2} s to {:.2} s ({} fixes): residual RMS {:.3} mm, {:.1} times the median window's: a gross tracker error or a jolt?",
+                w.start_s,
+                w.end_s,
+                w.fixes,
+                w.rms * 1e3,
+                w.rms / w.median_rms
+            )
+        })
+        .collect()
+}
+
 /// What `calibrate --method drive` prints.
 pub fn drive_listing(station: &str, sol: &DriveSolution) -> String {
     let mut s = String::new();
@@ -209,6 +229,17 @@ pub fn drive_listing(station: &str, sol: &DriveSolution) -> String {
         sol.rms.y * 1e3,
         sol.rms.z * 1e3
     );
+    if sol.left_out.is_empty() {
+        let _ = writeln!(s, "No window left out as an outlier.");
+    } else {
+        let _ = writeln!(
+            s,
+            "Windows left out as outliers (times from the first AHRS sample):"
+        );
+        for line in left_out_lines(sol) {
+            let _ = writeln!(s, "  {line}");
+        }
+    }
     let _ = writeln!(
         s,
         "Closed-form start {:.4} deg from the solution; {} Gauss-Newton iterations",

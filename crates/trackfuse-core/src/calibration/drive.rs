@@ -904,11 +904,14 @@ pub struct DriveSolution {
     pub start_c_g_n: Matrix3<f64>,
     pub iterations: usize,
     pub windows: Vec<DriveWindow>,
+    /// Of the fixes used (the windows kept).
     pub residuals: Vec<FixResidual>,
     /// RMS residual per axis of n, m.
     pub rms: Vector3<f64>,
     pub fixes_used: usize,
     pub manoeuvres: Manoeuvres,
+    /// Windows left out as outliers, in time order.
+    pub left_out: Vec<LeftOutWindow>,
 }
 
 impl DriveSolution {
@@ -1021,13 +1024,37 @@ pub fn solve_drive(
         lever: Vector3::new(0.0, 0.0, opts.lever_arm_z_m),
         dt: 0.0,
     };
-    let (state, iterations) = gauss_newton(start, &fixes, &windows, &opts.earth_rate_g)?;
+    let (mut state, mut iterations) = gauss_newton(start, &fixes, &windows, &opts.earth_rate_g)?;
+    let mut kept = windows.clone();
+    let mut left_out = Vec::new();
+    // A few rounds: a gross error also raises its neighbours' residuals
+    // until it is out.
+    for _ in 0..3 {
+        let (k, out) = outlier_windows(&state, &fixes, &kept, &opts.earth_rate_g);
+        if out.is_empty() {
+            break;
+        }
+        left_out.extend(out);
+        kept = k;
+        if left_out.len() * 4 > windows.len() || kept.len() < MIN_WINDOWS {
+            return Err(DriveError::Undetermined(format!(
+                "{} of {} windows have residuals far above the others' (a recording with jolts, gross tracker errors or a wrong time line?)",
+                left_out.len(),
+                windows.len()
+            )));
+        }
+        let (next, more) = gauss_newton(state, &fixes, &kept, &opts.earth_rate_g)?;
+        state = next;
+        iterations += more;
+    }
+    left_out.sort_by(|a, b| a.start_s.total_cmp(&b.start_s));
     let how = HowSolved {
         start_c_g_n,
         iterations,
         manoeuvres,
+        left_out,
     };
-    let sol = solution(&state, &fixes, &windows, opts, ahrs, how)?;
+    let sol = solution(&state, &fixes, &kept, opts, ahrs, how)?;
     check_determined(&sol, opts)?;
     Ok(sol)
 }
@@ -1037,6 +1064,67 @@ struct HowSolved {
     start_c_g_n: Matrix3<f64>,
     iterations: usize,
     manoeuvres: Manoeuvres,
+    left_out: Vec<LeftOutWindow>,
+}
+
+/// A window whose residual RMS is above this many times the median
+/// window's is left out. On clean simulated drives the largest window is
+/// under 3 times the median; one fix off by 50 mm makes its window about
+/// 10 times.
+pub const OUTLIER_WINDOW_FACTOR: f64 = 6.0;
+
+/// A window left out of the fit: a gross tracker error, a jolt.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LeftOutWindow {
+    pub start_s: f64,
+    pub end_s: f64,
+    pub fixes: usize,
+    /// Its residual RMS (three axes) and the median window's, m.
+    pub rms: f64,
+    pub median_rms: f64,
+}
+
+/// RMS of a window's residuals over its three axes.
+fn window_rms(state: &State, fixes: &[Fix], omega_n: &Vector3<f64>) -> f64 {
+    let ss: f64 = fixes
+        .iter()
+        .map(|f| state.residual(f, omega_n).norm_squared())
+        .sum();
+    (ss / (3.0 * fixes.len() as f64)).sqrt()
+}
+
+/// The windows to keep and those to leave out: a residual RMS above
+/// [`OUTLIER_WINDOW_FACTOR`] times the median window's.
+fn outlier_windows(
+    state: &State,
+    fixes: &[Fix],
+    windows: &[WindowRange],
+    omega_g: &Vector3<f64>,
+) -> (Vec<WindowRange>, Vec<LeftOutWindow>) {
+    let omega_n = state.c_g_n * omega_g;
+    let rms: Vec<f64> = windows
+        .iter()
+        .map(|w| window_rms(state, &fixes[w.start..w.end], &omega_n))
+        .collect();
+    let mut sorted = rms.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    let mut kept = Vec::with_capacity(windows.len());
+    let mut out = Vec::new();
+    for (w, r) in windows.iter().zip(rms) {
+        if r > OUTLIER_WINDOW_FACTOR * median {
+            out.push(LeftOutWindow {
+                start_s: fixes[w.start].t,
+                end_s: fixes[w.end - 1].t,
+                fixes: w.end - w.start,
+                rms: r,
+                median_rms: median,
+            });
+        } else {
+            kept.push(*w);
+        }
+    }
+    (kept, out)
 }
 
 /// The covariance (cluster-robust sandwich over the windows), the sigmas,
@@ -1065,8 +1153,9 @@ fn solution(
     let angle_cov = a * covariance * a.transpose();
     let sd = |i: usize| covariance[(i, i)].max(0.0).sqrt();
     let omega_n = state.c_g_n * opts.earth_rate_g;
-    let residuals: Vec<FixResidual> = fixes
+    let residuals: Vec<FixResidual> = windows
         .iter()
+        .flat_map(|w| &fixes[w.start..w.end])
         .map(|f| FixResidual {
             t_s: f.t,
             residual: state.residual(f, &omega_n),
@@ -1086,17 +1175,13 @@ fn solution(
         .map(|(w, (hw, _))| {
             let part = a * h_inv * hw * h_inv * a.transpose();
             let fx = &fixes[w.start..w.end];
-            let ss: f64 = residuals[w.start..w.end]
-                .iter()
-                .map(|r| r.residual.norm_squared())
-                .sum();
             DriveWindow {
                 start_s: fx[0].t,
                 end_s: fx[fx.len() - 1].t,
                 fixes: fx.len(),
                 kind: window_kind(ahrs, fx[0].t, fx[fx.len() - 1].t, opts.gravity),
                 share: std::array::from_fn(|i| part[(i, i)] / prior[(i, i)]),
-                rms: (ss / (3.0 * fx.len() as f64)).sqrt(),
+                rms: window_rms(state, fx, &omega_n),
             }
         })
         .collect();
@@ -1117,8 +1202,9 @@ fn solution(
         windows: drive_windows,
         residuals,
         rms,
-        fixes_used: fixes.len(),
+        fixes_used: windows.iter().map(|w| w.end - w.start).sum(),
         manoeuvres: how.manoeuvres,
+        left_out: how.left_out,
     })
 }
 
