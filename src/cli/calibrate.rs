@@ -85,7 +85,9 @@ pub struct CalibrateArgs {
     /// --method drive: the station name written to ALIGN.toml.
     #[arg(long, value_name = "NAME", default_value = "drive")]
     pub station: String,
-    /// Also draw an SVG report: circles, residuals per row, per-pose scatter.
+    /// Also draw an SVG report: circles, residuals per row, per-pose
+    /// scatter (a drive: the track, residuals over it, what each manoeuvre
+    /// contributed).
     #[arg(long, value_name = "REPORT.svg")]
     pub report: Option<PathBuf>,
     /// Target geometry (TOML `points_mm = [[..], [..], [..]]`: o, x_t, y_t in

@@ -38,7 +38,7 @@ pub enum Command {
     Replay(replay::ReplayArgs),
     /// Validate a config: exit 0, or print every error with line and column and exit 2.
     CheckConfig(check_config::CheckConfigArgs),
-    /// C_t^b and C_g^n from a calibration session (the paper's method or joint least squares).
+    /// C_t^b and C_g^n from a calibration session (the paper's method or joint least squares), or C_g^n from a drive (--method drive).
     Calibrate(calibrate::CalibrateArgs),
     /// Subscribe to a daemon and print its pose telegrams as JSON lines.
     Listen(listen::ListenArgs),
