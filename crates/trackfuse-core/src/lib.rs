@@ -9,7 +9,7 @@
 //! goes out while the AHRS is silent. Around it: [`conventions`] (frames,
 //! eq. 7, rotations), [`mounting`], [`time`] (integer nanoseconds),
 //! [`clock`] (device time onto host time), [`calibration`] (C_t^b and
-//! C_g^n from turntable sessions) and [`rng`] (the simulators' and tests'
+//! C_g^n from turntable sessions, C_g^n from a drive) and [`rng`] (the simulators' and tests'
 //! deterministic random streams). `docs/architecture.md` has the layers.
 
 pub mod ahrs_silent;

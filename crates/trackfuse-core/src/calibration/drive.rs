@@ -40,13 +40,20 @@
 //! of these manoeuvres is refused before solving ([`Manoeuvres`]), and a
 //! solution whose sigmas are still large is refused after.
 
+mod manoeuvres;
+mod windows;
+
+pub use manoeuvres::{Manoeuvres, MissingManoeuvre, WindowKind, manoeuvres};
+
 use super::so3;
 use super::stats::wrap_pi;
-use crate::conventions::{Euler, Table2Angles, skew};
+use crate::conventions::{Table2Angles, skew};
 use crate::earth::Earth;
 use crate::samples::{AhrsSample, TrackerReport};
+use manoeuvres::window_kind;
 use nalgebra::{Matrix3, Matrix3x2, SMatrix, SVector, Vector3};
 use std::fmt;
+use windows::{AhrsTrack, Fix, WindowRange, build_windows};
 
 /// The number of unknowns: rotation (3), bias (3), the lever arm's
 /// horizontal components (2), time offset. The vertical component is given
@@ -64,13 +71,9 @@ type FixJacobian = SMatrix<f64, 3, PARAMS>;
 pub const MIN_FIXES: usize = 500;
 /// The fewest AHRS samples a drive must have.
 pub const MIN_AHRS_SAMPLES: usize = 1000;
-/// The fewest fixes a window must have to be used.
-const MIN_WINDOW_FIXES: usize = 10;
 /// The fewest windows a solution needs: the sandwich covariance needs many
 /// more clusters than unknowns.
 pub const MIN_WINDOWS: usize = 3 * PARAMS;
-/// Half the span of the attitude fit at a fix, s.
-const ATTITUDE_FIT_S: f64 = 0.1;
 /// A reflector that stays within this of its first fix did not move, m.
 const NO_MOTION_M: f64 = 0.05;
 
@@ -117,41 +120,6 @@ impl DriveOptions {
 pub enum DriveSource {
     Ahrs,
     Tracker,
-}
-
-/// A manoeuvre the drive lacks, without which some angle is not observable.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum MissingManoeuvre {
-    /// No horizontal accelerations: standing still or a straight line at
-    /// constant speed; heading is not observable.
-    Accelerations,
-    /// No turns: the bias does not turn, so it cannot be told from the tilt.
-    Turns,
-    /// Turns of one sense only: at steady speed the heading error looks like
-    /// a bias along the track.
-    OtherTurningSense { left_deg: f64, right_deg: f64 },
-}
-
-impl fmt::Display for MissingManoeuvre {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            MissingManoeuvre::Accelerations => write!(
-                f,
-                "no accelerations (standing still or a straight line at constant speed): the heading is not observable; include starts and stops"
-            ),
-            MissingManoeuvre::Turns => write!(
-                f,
-                "no turns: the accelerometer bias cannot be told from the tilt; drive figure eights, turning both ways"
-            ),
-            MissingManoeuvre::OtherTurningSense {
-                left_deg,
-                right_deg,
-            } => write!(
-                f,
-                "turns of one sense only ({left_deg:.0} deg left, {right_deg:.0} deg right): the heading cannot be told from the bias along the track; drive figure eights, turning both ways"
-            ),
-        }
-    }
 }
 
 /// Why a drive cannot be calibrated.
@@ -232,436 +200,6 @@ impl fmt::Display for DriveError {
                 write!(f, "the drive does not determine the answer: {what}")
             }
         }
-    }
-}
-
-/// What the drive did, from the AHRS in blocks of [`Manoeuvres::BLOCK_S`].
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Manoeuvres {
-    /// Heading turned counterclockwise (left) and clockwise (right), deg.
-    pub left_deg: f64,
-    pub right_deg: f64,
-    /// Time with a horizontal acceleration above [`Manoeuvres::ACCEL`], s.
-    pub accelerating_s: f64,
-    /// ... of it along the track forwards and backwards (starts, stops), s.
-    pub speeding_up_s: f64,
-    pub slowing_down_s: f64,
-    pub duration_s: f64,
-}
-
-impl Manoeuvres {
-    pub const BLOCK_S: f64 = 0.5;
-    /// A block turning less than this counts as straight (the AHRS noise
-    /// summed over blocks is far below), deg.
-    pub const TURN_DEG: f64 = 0.5;
-    /// A horizontal acceleration, m/s^2 (10 mg: well above an AHRS's bias).
-    pub const ACCEL: f64 = 0.1;
-    /// What a drive needs: seconds of accelerations, degrees of turns in all
-    /// and of the rarer sense.
-    pub const NEEDED_ACCEL_S: f64 = 2.0;
-    pub const NEEDED_TURN_DEG: f64 = 90.0;
-    pub const NEEDED_SENSE_DEG: f64 = 45.0;
-
-    /// The manoeuvres this drive lacks.
-    pub fn missing(&self) -> Vec<MissingManoeuvre> {
-        let mut m = Vec::new();
-        if self.accelerating_s < Self::NEEDED_ACCEL_S {
-            m.push(MissingManoeuvre::Accelerations);
-        }
-        if self.left_deg + self.right_deg < Self::NEEDED_TURN_DEG {
-            m.push(MissingManoeuvre::Turns);
-        } else if self.left_deg.min(self.right_deg) < Self::NEEDED_SENSE_DEG {
-            m.push(MissingManoeuvre::OtherTurningSense {
-                left_deg: self.left_deg,
-                right_deg: self.right_deg,
-            });
-        }
-        m
-    }
-}
-
-impl fmt::Display for Manoeuvres {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "{:.0} s driven: turned {:.0} deg left and {:.0} deg right; accelerating {:.1} s, of it {:.1} s speeding up and {:.1} s slowing down",
-            self.duration_s,
-            self.left_deg,
-            self.right_deg,
-            self.accelerating_s,
-            self.speeding_up_s,
-            self.slowing_down_s
-        )
-    }
-}
-
-/// The AHRS forward axis in g made horizontal, and the horizontal
-/// acceleration, averaged over a block.
-fn block_motion(samples: &[AhrsSample], gravity: f64) -> (Vector3<f64>, Vector3<f64>) {
-    let mut forward = Vector3::zeros();
-    let mut accel = Vector3::zeros();
-    for s in samples {
-        let r = s.attitude.c_b_g();
-        forward += r.column(1);
-        accel += r * s.f_b;
-    }
-    let n = samples.len() as f64;
-    accel = accel / n - Vector3::new(0.0, 0.0, gravity);
-    forward.z = 0.0;
-    accel.z = 0.0;
-    (forward.normalize(), accel)
-}
-
-/// What the drive did (see [`Manoeuvres`]).
-pub fn manoeuvres(ahrs: &[AhrsSample], gravity: f64) -> Manoeuvres {
-    let mut m = Manoeuvres::default();
-    let Some((first, last)) = ahrs.first().zip(ahrs.last()) else {
-        return m;
-    };
-    m.duration_s = (last.t.0 - first.t.0) as f64 * 1e-9;
-    let mut previous_heading: Option<f64> = None;
-    let mut start = 0;
-    while start < ahrs.len() {
-        let t0 = ahrs[start].t.0;
-        let end = start
-            + ahrs[start..]
-                .iter()
-                .take_while(|s| ((s.t.0 - t0) as f64) * 1e-9 < Manoeuvres::BLOCK_S)
-                .count();
-        let block = &ahrs[start..end];
-        start = end;
-        let dur = (block.len() as f64 / ahrs.len() as f64) * m.duration_s;
-        let (forward, accel) = block_motion(block, gravity);
-        if accel.norm() > Manoeuvres::ACCEL {
-            m.accelerating_s += dur;
-        }
-        let along = accel.dot(&forward);
-        if along > Manoeuvres::ACCEL {
-            m.speeding_up_s += dur;
-        } else if along < -Manoeuvres::ACCEL {
-            m.slowing_down_s += dur;
-        }
-        // Heading clockwise from north: the forward axis is (sin, cos).
-        let heading = forward.x.atan2(forward.y);
-        if let Some(h) = previous_heading {
-            let turn = wrap_pi(heading - h).to_degrees();
-            if turn > Manoeuvres::TURN_DEG {
-                m.right_deg += turn;
-            } else if turn < -Manoeuvres::TURN_DEG {
-                m.left_deg -= turn;
-            }
-        }
-        previous_heading = Some(heading);
-    }
-    m
-}
-
-/// The AHRS as integrals over time: the g-frame acceleration `u = C_b^g f +
-/// g_vec` and `C_b^g`, each integrated once and twice from the first
-/// sample, taking both linear between samples.
-struct AhrsTrack {
-    t: Vec<f64>,
-    euler: Vec<Euler>,
-    c_b_g: Vec<Matrix3<f64>>,
-    u: Vec<Vector3<f64>>,
-    u1: Vec<Vector3<f64>>,
-    u2: Vec<Vector3<f64>>,
-    c1: Vec<Matrix3<f64>>,
-    c2: Vec<Matrix3<f64>>,
-}
-
-/// One step of the integrals of a quantity linear between `x0` and `x1`
-/// over `h`: `(x1, i1 + ..., i2 + ...)`.
-fn integrate_step<T>(x0: T, x1: T, i1: T, i2: T, h: f64) -> (T, T)
-where
-    T: Copy + std::ops::Add<Output = T> + std::ops::Mul<f64, Output = T>,
-{
-    let next1 = i1 + (x0 + x1) * (0.5 * h);
-    let next2 = i2 + i1 * h + (x0 * 2.0 + x1) * (h * h / 6.0);
-    (next1, next2)
-}
-
-/// `x` and its integrals `(x, i1, i2)` at `s` into an interval of length
-/// `h` over which `x` goes linearly from `x0` to `x1`, the integrals
-/// starting from `i1`, `i2` at its start.
-fn integrate_part<T>(x0: T, x1: T, i1: T, i2: T, h: f64, s: f64) -> (T, T, T)
-where
-    T: Copy
-        + std::ops::Add<Output = T>
-        + std::ops::Sub<Output = T>
-        + std::ops::Mul<f64, Output = T>,
-{
-    let d = (x1 - x0) * (1.0 / h);
-    let x = x0 + d * s;
-    let part1 = i1 + x0 * s + d * (0.5 * s * s);
-    let part2 = i2 + i1 * s + x0 * (0.5 * s * s) + d * (s * s * s / 6.0);
-    (x, part1, part2)
-}
-
-impl AhrsTrack {
-    fn new(ahrs: &[AhrsSample], t_ref: i64, gravity: f64) -> Self {
-        let n = ahrs.len();
-        let g_vec = Vector3::new(0.0, 0.0, -gravity);
-        let mut tr = AhrsTrack {
-            t: Vec::with_capacity(n),
-            euler: ahrs.iter().map(|s| s.attitude).collect(),
-            c_b_g: Vec::with_capacity(n),
-            u: Vec::with_capacity(n),
-            u1: Vec::with_capacity(n),
-            u2: Vec::with_capacity(n),
-            c1: Vec::with_capacity(n),
-            c2: Vec::with_capacity(n),
-        };
-        for (j, s) in ahrs.iter().enumerate() {
-            let r = s.attitude.c_b_g();
-            let u = r * s.f_b + g_vec;
-            let t = (s.t.0 - t_ref) as f64 * 1e-9;
-            if j == 0 {
-                tr.u1.push(Vector3::zeros());
-                tr.u2.push(Vector3::zeros());
-                tr.c1.push(Matrix3::zeros());
-                tr.c2.push(Matrix3::zeros());
-            } else {
-                let h = t - tr.t[j - 1];
-                let (a1, a2) = integrate_step(tr.u[j - 1], u, tr.u1[j - 1], tr.u2[j - 1], h);
-                let (m1, m2) = integrate_step(tr.c_b_g[j - 1], r, tr.c1[j - 1], tr.c2[j - 1], h);
-                tr.u1.push(a1);
-                tr.u2.push(a2);
-                tr.c1.push(m1);
-                tr.c2.push(m2);
-            }
-            tr.t.push(t);
-            tr.c_b_g.push(r);
-            tr.u.push(u);
-        }
-        tr
-    }
-
-    /// The attitude at `t` from a least-squares quadratic in time of each
-    /// eq. 7 angle over the samples within +-[`ATTITUDE_FIT_S`]: the
-    /// attitude the lever arm is turned with. A single sample's attitude
-    /// noise (0.05 deg on 0.9 m of lever arm is 0.8 mm) would be most of
-    /// the residual; the fit keeps any motion up to its curvature and
-    /// divides the noise by about sqrt(samples / 2.25).
-    fn fitted_attitude(&self, j: usize, t: f64) -> Matrix3<f64> {
-        let lo = self.t.partition_point(|&x| x < t - ATTITUDE_FIT_S);
-        let hi = self.t.partition_point(|&x| x <= t + ATTITUDE_FIT_S);
-        if hi < lo + 5 {
-            return self.at(j, t).2;
-        }
-        let centre = self.euler[j];
-        let mut ata = Matrix3::zeros();
-        let mut atb = Matrix3::zeros();
-        for k in lo..hi {
-            let d = self.t[k] - t;
-            let row = Vector3::new(1.0, d, d * d);
-            let e = self.euler[k];
-            let y = Vector3::new(
-                wrap_pi(e.heading - centre.heading),
-                e.pitch - centre.pitch,
-                e.roll - centre.roll,
-            );
-            ata += row * row.transpose();
-            atb += row * y.transpose();
-        }
-        match ata.cholesky() {
-            Some(ch) => {
-                let c = ch.solve(&atb);
-                Euler::new(
-                    centre.heading + c[(0, 0)],
-                    centre.pitch + c[(0, 1)],
-                    centre.roll + c[(0, 2)],
-                )
-                .c_b_g()
-            }
-            None => self.at(j, t).2,
-        }
-    }
-
-    /// `(P, M, R, M1)` at time `t` in interval `j` (`t[j] <= t <= t[j+1]`).
-    fn at(&self, j: usize, t: f64) -> (Vector3<f64>, Matrix3<f64>, Matrix3<f64>, Matrix3<f64>) {
-        let h = self.t[j + 1] - self.t[j];
-        let s = t - self.t[j];
-        let (_, _, p) = integrate_part(self.u[j], self.u[j + 1], self.u1[j], self.u2[j], h, s);
-        let (r, m1, m) = integrate_part(
-            self.c_b_g[j],
-            self.c_b_g[j + 1],
-            self.c1[j],
-            self.c2[j],
-            h,
-            s,
-        );
-        (p, m, r, m1)
-    }
-}
-
-/// One fix with everything the model needs, after the projection of its
-/// window (except `t`, the fix time, s since the first AHRS sample, and
-/// `z_raw`, the fix as measured).
-#[derive(Debug, Clone, Copy)]
-struct Fix {
-    t: f64,
-    z: Vector3<f64>,
-    p: Vector3<f64>,
-    m: Matrix3<f64>,
-    r: Matrix3<f64>,
-    v: Vector3<f64>,
-    s: Vector3<f64>,
-    /// The integral of `C_b^g`: with the lever arm, what `s` has of the
-    /// reflector's turning that the accelerometer centre does not.
-    m1: Matrix3<f64>,
-}
-
-/// A window of consecutive fixes: `fixes[start..end]`.
-#[derive(Debug, Clone, Copy)]
-struct WindowRange {
-    start: usize,
-    end: usize,
-}
-
-/// Removes from each `x` of a window its least-squares line in `tau`.
-fn detrend<T>(tau: &[f64], xs: &mut [T], zero: T)
-where
-    T: Copy
-        + std::ops::Add<Output = T>
-        + std::ops::Sub<Output = T>
-        + std::ops::Mul<f64, Output = T>,
-{
-    let n = tau.len() as f64;
-    let tm = tau.iter().sum::<f64>() / n;
-    let xm = xs.iter().fold(zero, |a, &x| a + x) * (1.0 / n);
-    let stt: f64 = tau.iter().map(|t| (t - tm) * (t - tm)).sum();
-    let stx = tau
-        .iter()
-        .zip(xs.iter())
-        .fold(zero, |a, (&t, &x)| a + (x - xm) * (t - tm));
-    let slope = stx * (1.0 / stt);
-    for (x, &t) in xs.iter_mut().zip(tau) {
-        *x = (*x - xm) - slope * (t - tm);
-    }
-}
-
-/// Projects a window's fixes onto the complement of `[1, tau]`.
-fn project_window(fixes: &mut [Fix]) {
-    let tau: Vec<f64> = fixes.iter().map(|f| f.t).collect();
-    macro_rules! field {
-        ($name:ident, $zero:expr) => {{
-            let mut xs: Vec<_> = fixes.iter().map(|f| f.$name).collect();
-            detrend(&tau, &mut xs, $zero);
-            for (f, x) in fixes.iter_mut().zip(xs) {
-                f.$name = x;
-            }
-        }};
-    }
-    field!(z, Vector3::zeros());
-    field!(p, Vector3::zeros());
-    field!(m, Matrix3::zeros());
-    field!(r, Matrix3::zeros());
-    field!(v, Vector3::zeros());
-    field!(s, Vector3::zeros());
-    field!(m1, Matrix3::zeros());
-}
-
-/// The fixes in windows of `window_s`, with their tracker velocity and
-/// Coriolis integral, projected. A gap in the fixes or the AHRS ends a window.
-fn build_windows(
-    track: &AhrsTrack,
-    fixes: &[(f64, Vector3<f64>)],
-    window_s: f64,
-    max_gap_s: f64,
-) -> (Vec<Fix>, Vec<WindowRange>) {
-    let mut out: Vec<Fix> = Vec::with_capacity(fixes.len());
-    let mut windows = Vec::new();
-    let mut current: Vec<Fix> = Vec::new();
-    let mut j = 0;
-    let close = |current: &mut Vec<Fix>, out: &mut Vec<Fix>, windows: &mut Vec<WindowRange>| {
-        if current.len() >= MIN_WINDOW_FIXES {
-            finish_window(current);
-            let start = out.len();
-            out.append(current);
-            windows.push(WindowRange {
-                start,
-                end: out.len(),
-            });
-        }
-        current.clear();
-    };
-    let velocities = tracker_velocities(fixes, max_gap_s);
-    for (&(t, z), &v) in fixes.iter().zip(&velocities) {
-        while j + 1 < track.t.len() && track.t[j + 1] < t {
-            j += 1;
-        }
-        if t < track.t[0] || j + 1 >= track.t.len() || track.t[j + 1] - track.t[j] > max_gap_s {
-            close(&mut current, &mut out, &mut windows);
-            continue;
-        }
-        if let Some(first) = current.first() {
-            let last = current[current.len() - 1].t;
-            if t - first.t >= window_s || t - last > max_gap_s {
-                close(&mut current, &mut out, &mut windows);
-            }
-        }
-        let (p, m, _, m1) = track.at(j, t);
-        let r = track.fitted_attitude(j, t);
-        current.push(Fix {
-            t,
-            z,
-            p,
-            m,
-            r,
-            v,
-            s: Vector3::zeros(),
-            m1,
-        });
-    }
-    close(&mut current, &mut out, &mut windows);
-    (out, windows)
-}
-
-/// The tracker's velocity at each fix: a central difference over up to
-/// +-5 fixes without a gap (the time offset's regressor, needed to far less
-/// precision than the fixes carry), one-sided only where the fixes end.
-fn tracker_velocities(fixes: &[(f64, Vector3<f64>)], max_gap_s: f64) -> Vec<Vector3<f64>> {
-    let n = fixes.len();
-    let connected = |a: usize, b: usize| fixes[b].0 - fixes[a].0 <= max_gap_s * (b - a) as f64;
-    (0..n)
-        .map(|k| {
-            let mut half = 5.min(k).min(n - 1 - k);
-            while half > 1 && !connected(k - half, k + half) {
-                half -= 1;
-            }
-            let (a, b) = if half >= 1 && connected(k - half, k + half) {
-                (k - half, k + half)
-            } else if k + 1 < n && connected(k, k + 1) {
-                (k, k + 1)
-            } else if k > 0 {
-                (k - 1, k)
-            } else {
-                return Vector3::zeros();
-            };
-            (fixes[b].1 - fixes[a].1) / (fixes[b].0 - fixes[a].0)
-        })
-        .collect()
-}
-
-/// Fills a window's tracker velocities and position integrals, then
-/// projects it.
-fn finish_window(fixes: &mut [Fix]) {
-    let n = fixes.len();
-    let mut s = Vector3::zeros();
-    for k in 1..n {
-        s += (fixes[k].z + fixes[k - 1].z - 2.0 * fixes[0].z)
-            * (0.5 * (fixes[k].t - fixes[k - 1].t));
-        fixes[k].s = s;
-    }
-    let t_raw: Vec<f64> = fixes.iter().map(|f| f.t).collect();
-    let t0 = t_raw[0];
-    for f in fixes.iter_mut() {
-        f.t -= t0;
-    }
-    project_window(fixes);
-    for (f, t) in fixes.iter_mut().zip(t_raw) {
-        f.t = t;
     }
 }
 
@@ -823,38 +361,6 @@ fn closed_form_start(fixes: &[Fix]) -> Result<Matrix3<f64>, DriveError> {
     let c1: Vector3<f64> = q.column(0).into();
     let c2: Vector3<f64> = q.column(1).into();
     Ok(Matrix3::from_columns(&[c1, c2, c1.cross(&c2)]))
-}
-
-/// What one kind of stretch of the drive contributed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum WindowKind {
-    LeftTurn,
-    RightTurn,
-    SpeedingUp,
-    SlowingDown,
-    /// Neither turning nor speeding up or slowing down: standing still or
-    /// cruising (the AHRS alone cannot tell them apart); contributes little.
-    Steady,
-}
-
-impl WindowKind {
-    pub const ALL: [WindowKind; 5] = [
-        WindowKind::LeftTurn,
-        WindowKind::RightTurn,
-        WindowKind::SpeedingUp,
-        WindowKind::SlowingDown,
-        WindowKind::Steady,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            WindowKind::LeftTurn => "left turn",
-            WindowKind::RightTurn => "right turn",
-            WindowKind::SpeedingUp => "speeding up",
-            WindowKind::SlowingDown => "slowing down",
-            WindowKind::Steady => "steady",
-        }
-    }
 }
 
 /// One window of the solution.
@@ -1208,35 +714,6 @@ fn solution(
     })
 }
 
-/// What the vehicle did in a window (from the AHRS samples of its span).
-fn window_kind(ahrs: &[AhrsSample], start_s: f64, end_s: f64, gravity: f64) -> WindowKind {
-    let t_ref = ahrs[0].t.0;
-    let at = |t: f64| {
-        let ns = t_ref + (t * 1e9) as i64;
-        ahrs.partition_point(|s| s.t.0 < ns)
-    };
-    let (a, b) = (at(start_s), at(end_s).max(at(start_s) + 1).min(ahrs.len()));
-    let m = manoeuvres(&ahrs[a..b], gravity);
-    let dur = (end_s - start_s).max(1e-9);
-    // 5 deg/s of turning makes it a turn; 1/4 of the time accelerating
-    // along the track a start or a stop.
-    let turn = m.right_deg - m.left_deg;
-    if turn.abs() > 5.0 * dur {
-        return if turn > 0.0 {
-            WindowKind::RightTurn
-        } else {
-            WindowKind::LeftTurn
-        };
-    }
-    if m.speeding_up_s > 0.25 * dur {
-        WindowKind::SpeedingUp
-    } else if m.slowing_down_s > 0.25 * dur {
-        WindowKind::SlowingDown
-    } else {
-        WindowKind::Steady
-    }
-}
-
 /// Refuses a solution some part of which the drive left undetermined.
 fn check_determined(sol: &DriveSolution, opts: &DriveOptions) -> Result<(), DriveError> {
     let names = ["yaw", "pitch", "roll"];
@@ -1265,6 +742,7 @@ fn check_determined(sol: &DriveSolution, opts: &DriveOptions) -> Result<(), Driv
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::conventions::Euler;
     use crate::rng::Rng;
     use crate::time::Timestamp;
 

@@ -17,6 +17,11 @@
 //!   and a Gauss-Newton / Levenberg-Marquardt refinement on SO(3), sigmas
 //!   from the residuals and outlier rows named and excluded.
 //!
+//! And without a session: [`drive::solve_drive`], one station's `C_g^n`
+//! (with the lever arm, the accelerometer bias and the tracker's time
+//! offset) from a drive's AHRS samples and tracker fixes, by batch least
+//! squares over windows of the drive.
+//!
 //! Units are SI: points in metres, angles in radians.
 
 pub mod drive;
