@@ -251,39 +251,49 @@ fn modes_and_header(path: &Path) -> (Vec<String>, String) {
     (modes, header)
 }
 
-#[test]
-fn replay_smooth_keeps_the_output_format_and_says_what_it_changed() {
-    let dir = scratch("smooth");
-    let rec = dir.join("rec");
+/// Simulates `scenario` into `dir/name`; returns a function naming its
+/// files.
+fn simulated(dir: &Path, name: &str, scenario: &str) -> impl Fn(&str) -> String {
+    let rec = dir.join(name);
     let o = trackfuse(&[
         "simulate",
         "--scenario",
-        "demo",
+        scenario,
         "--out",
         rec.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let p = |f: &str| rec.join(f).to_str().unwrap().to_string();
+    move |f: &str| rec.join(f).to_str().unwrap().to_string()
+}
+
+/// Replays the recording `p` names to `out`, `extra` added; asserts it
+/// succeeded and returns its summary.
+fn replay_ok(p: &impl Fn(&str) -> String, out: &Path, extra: &[&str]) -> String {
+    let o = replay(&p("config.toml"), &p("A.csv"), &p("T.csv"), out, extra);
+    assert!(o.status.success(), "{}", stderr(&o));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn replay_smooth_keeps_the_output_format_and_says_what_it_changed() {
+    let dir = scratch("smooth");
+    let p = simulated(&dir, "rec", "demo");
     let forward = dir.join("forward.csv");
     let smoothed = dir.join("smoothed.csv");
     let svg = dir.join("smoothed.svg");
-    let o = replay(&p("config.toml"), &p("A.csv"), &p("T.csv"), &forward, &[]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let o = replay(
-        &p("config.toml"),
-        &p("A.csv"),
-        &p("T.csv"),
+    replay_ok(&p, &forward, &[]);
+    let truth = p("truth.csv");
+    let summary = replay_ok(
+        &p,
         &smoothed,
         &[
             "--smooth",
             "--truth",
-            &p("truth.csv"),
+            &truth,
             "--plot",
             svg.to_str().unwrap(),
         ],
     );
-    assert!(o.status.success(), "{}", stderr(&o));
-    let summary = String::from_utf8_lossy(&o.stdout);
     assert!(
         summary.contains("smoothing: 3 occlusions smoothed"),
         "{summary}"
@@ -314,39 +324,24 @@ fn replay_smooth_keeps_the_output_format_and_says_what_it_changed() {
 #[test]
 fn replay_smooth_without_a_reacquisition_writes_the_forward_output() {
     let dir = scratch("smooth-nothing");
-    let rec = dir.join("rec");
-    let o = trackfuse(&[
-        "simulate",
-        "--scenario",
-        "visible",
-        "--out",
-        rec.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let p = |f: &str| rec.join(f).to_str().unwrap().to_string();
+    let p = simulated(&dir, "rec", "visible");
     let forward = dir.join("forward.csv");
     let smoothed = dir.join("smoothed.csv");
-    assert!(
-        replay(&p("config.toml"), &p("A.csv"), &p("T.csv"), &forward, &[])
-            .status
-            .success()
-    );
-    let o = replay(
-        &p("config.toml"),
-        &p("A.csv"),
-        &p("T.csv"),
-        &smoothed,
-        &["--smooth"],
-    );
-    assert!(o.status.success(), "{}", stderr(&o));
-    assert!(
-        String::from_utf8_lossy(&o.stdout).contains("nothing to smooth"),
-        "{}",
-        String::from_utf8_lossy(&o.stdout)
-    );
+    replay_ok(&p, &forward, &[]);
+    let summary = replay_ok(&p, &smoothed, &["--smooth"]);
+    assert!(summary.contains("nothing to smooth"), "{summary}");
     assert_eq!(
         std::fs::read(&forward).unwrap(),
         std::fs::read(&smoothed).unwrap()
+    );
+    // An occlusion the recording ends in has no fix after it: left as the
+    // forward filter had it, and the summary says so.
+    let p = simulated(&dir, "curves", "curves");
+    let summary = replay_ok(&p, &smoothed, &["--smooth"]);
+    assert!(summary.contains("nothing to smooth"), "{summary}");
+    assert!(
+        summary.contains("1 at the end of the recording"),
+        "{summary}"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -8,7 +8,7 @@
 //!    of yaw, pitch and roll over the drive, and the shares summed per kind
 //!    of manoeuvre (left and right turns, speeding up, slowing down, steady).
 
-use super::calibrate_report::{err, range};
+use super::calibrate_report::{draw_legend, err, range};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
@@ -148,14 +148,7 @@ fn draw_residuals(area: &Area<'_>, sol: &DriveSolution) -> Result<(), String> {
             .label(name)
             .legend(move |(x, y)| Circle::new((x + 8, y), 3, color.filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .label_font((FONT, 11))
-        .draw()
-        .map_err(err)?;
+    draw_legend(&mut chart)?;
     Ok(())
 }
 
@@ -193,14 +186,7 @@ fn draw_window_shares(area: &Area<'_>, sol: &DriveSolution) -> Result<(), String
             .label(name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .label_font((FONT, 11))
-        .draw()
-        .map_err(err)?;
+    draw_legend(&mut chart)?;
     Ok(())
 }
 
@@ -245,13 +231,6 @@ fn draw_kind_shares(area: &Area<'_>, sol: &DriveSolution) -> Result<(), String> 
             .label(name)
             .legend(move |(x, y)| Rectangle::new([(x, y - 4), (x + 12, y + 4)], color.filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .label_font((FONT, 11))
-        .draw()
-        .map_err(err)?;
+    draw_legend(&mut chart)?;
     Ok(())
 }

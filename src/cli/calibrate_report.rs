@@ -57,6 +57,23 @@ pub(super) fn err<E: std::fmt::Display>(e: E) -> String {
 }
 
 /// A range around values with a margin, never empty.
+/// The legend every chart of the reports has: upper right, framed, on a
+/// light ground.
+pub(super) fn draw_legend<'a, DB, CT>(chart: &mut ChartContext<'a, DB, CT>) -> Result<(), String>
+where
+    DB: DrawingBackend + 'a,
+    CT: CoordTranslate,
+{
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .label_font((FONT, 11))
+        .draw()
+        .map_err(err)
+}
+
 pub(super) fn range(values: impl Iterator<Item = f64>, symmetric: bool) -> std::ops::Range<f64> {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in values.filter(|v| v.is_finite()) {
@@ -325,14 +342,7 @@ fn draw_circles(area: &Area<'_>, circles: &[Circle3]) -> Result<(), String> {
                 )))
                 .map_err(err)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .label_font((FONT, 11))
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut chart)?;
     }
     Ok(())
 }
@@ -386,14 +396,7 @@ fn draw_circle_residuals(area: &Area<'_>, circles: &[Circle3]) -> Result<(), Str
         chart
             .draw_series(normal.iter().map(|&p| Circle::new(p, 2, GREEN.filled())))
             .map_err(err)?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .label_font((FONT, 11))
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut chart)?;
     }
     Ok(())
 }
@@ -446,14 +449,7 @@ fn draw_row_residuals(area: &Area<'_>, rows: &[RowPoint]) -> Result<(), String> 
         .map_err(err)?
         .label("outlier (left out)")
         .legend(|(x, y)| Cross::new((x + 8, y), 4, RED.stroke_width(2)));
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .label_font((FONT, 11))
-        .draw()
-        .map_err(err)?;
+    draw_legend(&mut chart)?;
 
     let yr = range(rows.iter().map(|r| r.point_um).chain([0.0]), false);
     let mut chart = ChartBuilder::on(&panels[1])
@@ -553,14 +549,7 @@ fn draw_scatter(area: &Area<'_>, all: &[Scatter]) -> Result<(), String> {
             }
             x0 = x1;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .label_font((FONT, 11))
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut chart)?;
     }
     Ok(())
 }
