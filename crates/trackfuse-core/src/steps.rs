@@ -4,8 +4,9 @@
 //!
 //! The engine calls a [`StepObserver`] at every covariance propagation,
 //! every fix update and every re-initialisation. The daemon's engine has
-//! [`NoObserver`], whose empty methods compile away: the per-sample path
-//! pays nothing for the hook.
+//! [`NoObserver`], whose empty methods compile away (what is left of the
+//! hook on the per-sample path is inlining it moved: about 1 % of a
+//! replay's instructions, docs/performance.md).
 
 use crate::filter::{Cov, Transition, Weighed};
 use crate::time::Timestamp;
